@@ -46,13 +46,10 @@ def parse_ids(text: str) -> list[int]:
 
 
 def load_object_models(path: str | Path) -> dict:
-    """ObjectModels from a BOP models folder or an objects YAML (``surfemb_core.objects``)."""
-    from surfemb_core import objects as objects_mod
+    """ObjectModels from a BOP models folder or an objects YAML (``objects.load_objects``)."""
+    from surfemb_core.objects import load_objects
 
-    p = Path(path)
-    if p.is_dir():
-        return objects_mod.load_bop_models(p)
-    return objects_mod.load_objects_yaml(p)
+    return load_objects(path)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -63,23 +63,18 @@ def parse_pixels(text: str) -> list[tuple[int, int]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     from surfemb_core.bop.dataset import BopSplit
-    from surfemb_core.cli.import_checkpoint import load_object_models
-    from surfemb_core.geometry.crop import inference_crop, warp_crop
-    from surfemb_core.models import ObjectKeyCache, infer_queries
-    from surfemb_core.models.checkpoint import load_checkpoint
-    from surfemb_core.objects import even_surface_samples
+    from surfemb_core.io import save_png
+    from surfemb_core.models.checkpoint import check_objects, load_checkpoint
+    from surfemb_core.objects import load_objects
     from surfemb_core.render.renderer import get_renderer
-    from surfemb_core.viz.embeddings import instance_pictures, save_png
+    from surfemb_core.viz.embeddings import crop_embedding_pictures
 
-    objects = load_object_models(args.objects or args.dataset / "models")
+    objects = load_objects(args.objects or args.dataset / "models")
     ck = load_checkpoint(args.checkpoint, map_location=args.device)
     known = {o.obj_id for o in ck.objects}
-    from surfemb_core.models.checkpoint import check_objects
     check_objects(ck.spec, [o for i, o in objects.items() if i in known], args.checkpoint)
-    model = ck.model
+    pixels = parse_pixels(args.pixels) if args.pixels else None
     split = BopSplit(args.dataset, args.split)
     rgb = split.rgb(args.scene, args.image)
     K = split.camera(args.scene, args.image).K
@@ -88,7 +83,6 @@ def run(args: argparse.Namespace) -> int:
     chosen = (range(len(gts)) if args.instances is None
               else [int(x) for x in args.instances.split(",")])
     rng = np.random.default_rng(args.seed)
-    cache = ObjectKeyCache()
     renderer = get_renderer()
     written = []
     for g in chosen:
@@ -103,40 +97,30 @@ def run(args: argparse.Namespace) -> int:
             log.info("instance %d: visible fraction %.2f, skipped", g, info.visib_fract)
             continue
         obj = objects[gt.obj_id]
-        crop = inference_crop((x, y, x + w, y + h), K, res=args.res)
-        crop_rgb = warp_crop(rgb, crop)
-        ren = renderer.render_object(obj, crop.K_crop, gt.pose, args.res, args.res)
-        out = infer_queries(model, crop_rgb[None], [gt.obj_id], tta=not args.no_tta,
-                            device=args.device)
-        idx = model.obj_index(gt.obj_id)
-        key_img = np.zeros((args.res, args.res, model.emb_dim), np.float32)
-        if ren.mask.any():
-            with torch.no_grad():
-                model.eval()
-                coords = torch.from_numpy(np.ascontiguousarray(ren.coords[ren.mask]))
-                key_img[ren.mask] = model.keys(idx, coords.to(args.device)).cpu().numpy()
-        center, radius = ck.normalisation(gt.obj_id) if ck.objects[idx].radius else (
-            obj.center, obj.radius)
-        samples = even_surface_samples(obj, n=args.n_samples)
-        keys = cache.get(model, gt.obj_id, (samples.points - center) / radius).cpu().numpy()
-        if args.pixels:
-            pixels = parse_pixels(args.pixels)
-        else:
-            vs, us = np.nonzero(ren.mask)
-            if len(us) == 0:
-                continue
-            pick = rng.choice(len(us), size=min(args.n_pixels, len(us)), replace=False)
-            pixels = [(int(us[i]), int(vs[i])) for i in pick]
-        pics = instance_pictures(
-            crop_rgb, out.mask_logits[0].cpu().numpy(), out.queries[0].cpu().numpy(), key_img,
-            ren.mask, pixels, samples.points, keys, gt.pose.R_cam_obj, gt.pose.t_cam_obj,
-            crop.K_crop, ren.depth)
+        pics = crop_embedding_pictures(
+            ck.model, obj, _normalisation(ck, obj), rgb, K, (x, y, x + w, y + h), gt.pose,
+            renderer, res=args.res, tta=not args.no_tta, device=args.device,
+            n_samples=args.n_samples, pixels=pixels, n_pixels=args.n_pixels, rng=rng)
+        if pics is None:
+            log.info("instance %d: the object is not visible in its crop, skipped", g)
+            continue
         stem = f"s{args.scene:06d}_i{args.image:06d}_g{g}_obj{gt.obj_id:06d}"
-        for name, img in pics.items():
+        for name, img in pics.pictures.items():
             written.append(save_png(args.out / f"{stem}_{name}.png", img))
-        print(f"instance {g} (object {gt.obj_id}, {obj.name}): pixels {pixels} -> "
+        print(f"instance {g} (object {gt.obj_id}, {obj.name}): pixels {pics.pixels} -> "
               f"{args.out / (stem + '_sheet.png')}")
     if not written:
         log.warning("no instance of scene %d image %d could be drawn", args.scene, args.image)
         return 1
     return 0
+
+
+def _normalisation(ck, obj) -> tuple[np.ndarray, float]:
+    """The checkpoint's (center mm, radius mm) for ``obj``; the object's own sphere when the
+    checkpoint stores none (older files)."""
+    from surfemb_core.errors import CheckpointError
+
+    try:
+        return ck.normalisation(obj.obj_id)
+    except CheckpointError:
+        return np.asarray(obj.center, np.float64), float(obj.radius)

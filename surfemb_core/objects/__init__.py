@@ -5,6 +5,7 @@ from surfemb_core.objects.model import (
     load_bop_models,
     load_mesh,
     load_object,
+    load_objects,
     load_objects_yaml,
     make_object,
 )
@@ -27,6 +28,7 @@ __all__ = [
     "load_bop_models",
     "load_mesh",
     "load_object",
+    "load_objects",
     "load_objects_yaml",
     "make_object",
     "nn_distance_cv",

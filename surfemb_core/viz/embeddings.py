@@ -11,19 +11,22 @@ surface samples; it is drawn on the object at its ground-truth pose by projectin
 into the crop (keeping those that pass a depth test against the object's render) and
 accumulating their probability per pixel.
 
-All functions take and return numpy arrays; nothing is shown or written except by
-:func:`save_png`.
+All functions take and return numpy arrays; nothing is shown or written (``surfemb_core.io.
+save_png`` writes the pictures). :func:`crop_embedding_pictures` is the whole pipeline for one
+object instance (crop, query model, keys re-normalised to the checkpoint's sphere, pictures),
+shared by ``surfemb show`` and the demo.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from surfemb_core.errors import ShapeError
+from surfemb_core.io import save_png  # noqa: F401  (re-exported: the one PNG writer)
 
 GREY = 0.5
 
@@ -207,18 +210,6 @@ def hstack_panels(panels: Sequence[np.ndarray], gap: int = 4) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
-def save_png(path: str | Path, rgb_u8: np.ndarray) -> Path:
-    """Write an RGB uint8 image as PNG (creates the folder)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img = np.asarray(rgb_u8)
-    if img.ndim == 3:
-        img = img[..., ::-1]
-    if not cv2.imwrite(str(path), np.ascontiguousarray(img)):
-        raise OSError(f"could not write {path}")
-    return path
-
-
 def instance_pictures(crop_rgb: np.ndarray, mask_logits: np.ndarray, queries: np.ndarray,
                       key_image: np.ndarray, gt_mask: np.ndarray,
                       pixels: Sequence[tuple[int, int]],
@@ -266,3 +257,137 @@ def instance_pictures(crop_rgb: np.ndarray, mask_logits: np.ndarray, queries: np
         out[f"dist_{i}"] = mark_pixels(img, [(u, v)], [marker_colors(len(pixels))[i]])
     out["sheet"] = hstack_panels([out[k] for k in out])
     return out
+
+
+@dataclass(frozen=True)
+class InstancePictures:
+    """The pictures of one object instance (:func:`crop_embedding_pictures`).
+
+    Attributes:
+        pictures: name -> (res, res, 3) uint8 RGB (``sheet`` is wider): see
+            :func:`instance_pictures`.
+        pixels: the query pixels (u, v) of the ``dist_<i>`` pictures, crop coordinates.
+        K_crop: (3, 3) float64 intrinsics of the crop, pixels.
+    """
+
+    pictures: dict
+    pixels: list
+    K_crop: np.ndarray
+
+
+def rendered_key_image(model, obj, normalisation: tuple[np.ndarray, float], render,
+                       device="cpu") -> np.ndarray:
+    """Keys of the object coordinates of a render, re-normalised to the key model's sphere.
+
+    The renderer's coordinates are normalised to the object's own bounding sphere
+    (``obj.center``, ``obj.radius``); the key model expects the sphere it was trained with
+    (``normalisation``), which may differ (another mesh version, an imported checkpoint). The
+    coordinates are mapped back to mm and normalised again before the key model sees them.
+
+    Args:
+        model: a ``SurfEmbModel`` that knows ``obj.obj_id``.
+        obj: the ``ObjectModel`` that was rendered.
+        normalisation: (center (3,) float64 mm, radius float mm) of the key model's input.
+        render: ``ObjectRender`` with coords (H, W, 3) float32 (object's sphere) and mask
+            (H, W) bool.
+        device: torch device of the model.
+
+    Returns:
+        (H, W, E) float32 keys, 0 outside the mask.
+    """
+    import torch
+
+    center = np.asarray(normalisation[0], np.float64).reshape(3)
+    radius = float(normalisation[1])
+    mask = np.asarray(render.mask, bool)
+    key_img = np.zeros((*mask.shape, model.emb_dim), np.float32)
+    if not mask.any():
+        return key_img
+    pts = obj.denormalize(np.asarray(render.coords)[mask].astype(np.float64))
+    coords = torch.from_numpy(((pts - center) / radius).astype(np.float32))
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            keys = model.keys(model.obj_index(obj.obj_id), coords.to(device))
+    finally:
+        model.train(was_training)
+    key_img[mask] = keys.float().cpu().numpy()
+    return key_img
+
+
+def crop_embedding_pictures(model, obj, normalisation: tuple[np.ndarray, float],
+                            rgb: np.ndarray, K: np.ndarray, box_xyxy, pose, renderer, *,
+                            res: int = 224, tta: bool = True, device="cpu",
+                            n_samples: int = 20_000,
+                            pixels: Sequence[tuple[int, int]] | None = None, n_pixels: int = 3,
+                            rng: np.random.Generator | None = None,
+                            visible_mask: np.ndarray | None = None,
+                            key_cache=None) -> InstancePictures | None:
+    """Embedding pictures of one object instance, from the image to the panels.
+
+    Crops the image around ``box_xyxy`` (``geometry.crop.inference_crop``), runs the query
+    model (with the rotation ensemble when ``tta``), renders the object alone at ``pose`` into
+    the crop, computes the keys of the rendered object coordinates and of ``n_samples`` even
+    surface samples, and draws :func:`instance_pictures`. Coordinates given to the key model are
+    normalised with ``normalisation`` (the checkpoint's sphere for the object), not with the
+    object's own sphere, so a checkpoint trained with another sphere is pictured correctly.
+
+    Args:
+        model: a ``SurfEmbModel`` that knows ``obj.obj_id``.
+        obj: the ``ObjectModel`` (mesh in mm).
+        normalisation: (center (3,) float64 mm, radius float mm) of the key model's input,
+            e.g. ``LoadedCheckpoint.normalisation(obj_id)``.
+        rgb: (H, W, 3) uint8 RGB image.
+        K: (3, 3) float64 intrinsics of ``rgb``, pixels.
+        box_xyxy: (4,) box (x1, y1, x2, y2), pixels.
+        pose: ``Pose`` of the object in the camera (mm), e.g. the ground truth.
+        renderer: a ``render.Renderer`` (``get_renderer()``).
+        res: crop side, pixels (a multiple of 32).
+        tta: four-rotation test-time augmentation.
+        device: torch device of the model.
+        n_samples: even surface samples for the distributions.
+        pixels: query pixels (u, v) in crop coordinates; None: ``n_pixels`` drawn with ``rng``
+            among the pixels of the rendered silhouette (and of ``visible_mask`` when given).
+        n_pixels: how many pixels to draw when ``pixels`` is None.
+        rng: generator for the pixel draw (default ``default_rng(0)``).
+        visible_mask: (H, W) bool visible mask of the instance in the image, or None.
+        key_cache: ``models.ObjectKeyCache`` for the surface keys (default: the process' cache).
+
+    Returns:
+        InstancePictures, or None when no query pixel can be drawn (object not in the crop).
+
+    Raises:
+        ShapeError: a given pixel lies outside the crop.
+    """
+    from surfemb_core.geometry.crop import inference_crop, warp_crop
+    from surfemb_core.models.inference import infer_queries, object_keys
+    from surfemb_core.objects import even_surface_samples
+
+    center = np.asarray(normalisation[0], np.float64).reshape(3)
+    radius = float(normalisation[1])
+    crop = inference_crop(tuple(float(v) for v in box_xyxy), K, res=res)
+    crop_rgb = warp_crop(rgb, crop)
+    ren = renderer.render_object(obj, crop.K_crop, pose, res, res)
+    q = infer_queries(model, crop_rgb[None], [obj.obj_id], tta=tta, device=device)
+    key_img = rendered_key_image(model, obj, (center, radius), ren, device=device)
+    samples = even_surface_samples(obj, n=n_samples)
+    pts_norm = ((np.asarray(samples.points, np.float64) - center) / radius).astype(np.float32)
+    keys = object_keys(model, obj.obj_id, pts_norm, cache=key_cache).detach().cpu().numpy()
+    if pixels is None:
+        allowed = ren.mask
+        if visible_mask is not None:
+            allowed = allowed & warp_crop(np.asarray(visible_mask).astype(np.uint8), crop,
+                                          cv2.INTER_NEAREST).astype(bool)
+        vs, us = np.nonzero(allowed)
+        if len(us) == 0:
+            return None
+        rng = rng if rng is not None else np.random.default_rng(0)
+        pick = rng.choice(len(us), size=min(int(n_pixels), len(us)), replace=False)
+        pixels = [(int(us[i]), int(vs[i])) for i in pick]
+    pixels = [(int(u), int(v)) for u, v in pixels]
+    pics = instance_pictures(
+        crop_rgb, q.mask_logits[0].cpu().numpy(), q.queries[0].cpu().numpy(), key_img,
+        ren.mask, pixels, np.asarray(samples.points), keys, pose.R_cam_obj, pose.t_cam_obj,
+        crop.K_crop, ren.depth)
+    return InstancePictures(pictures=pics, pixels=pixels, K_crop=crop.K_crop)

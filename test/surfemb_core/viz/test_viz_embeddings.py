@@ -142,3 +142,63 @@ def test_show_cli_end_to_end(tmp_path):
     assert (np.abs(keys.astype(int) - 128).sum(-1) > 0).sum() > 100   # the object is coloured
     dist = cv2.imread(str(out / (stem + "dist_0.png")))
     assert dist.std() > 1
+
+
+def test_rendered_keys_use_the_checkpoint_sphere():
+    """Rendered coordinates (object's sphere) are re-normalised to the key model's sphere."""
+    from surfemb_core.models import SurfEmbModel
+    from surfemb_core.objects import load_bop_models
+    from surfemb_core.render import ObjectRender
+    from surfemb_core.viz.embeddings import rendered_key_image
+
+    obj = load_bop_models(ASSETS)[2]
+    torch.manual_seed(0)
+    model = SurfEmbModel([2], width=0.125, mlp_hidden_features=32)
+    rng = np.random.default_rng(0)
+    mask = np.zeros((8, 8), bool)
+    mask[2:6, 3:7] = True
+    coords = rng.uniform(-0.9, 0.9, (8, 8, 3)).astype(np.float32)
+    depth = np.where(mask, 100.0, 0.0).astype(np.float32)
+    ren = ObjectRender(coords=coords, mask=mask, depth=depth)
+    center, radius = obj.center + np.array([3.0, -2.0, 1.0]), 1.3 * obj.radius
+    img = rendered_key_image(model, obj, (center, radius), ren)
+    pts_mm = coords[mask].astype(np.float64) * obj.radius + obj.center
+    with torch.no_grad():
+        ref = model.keys(0, torch.from_numpy(((pts_mm - center) / radius).astype(np.float32)))
+    np.testing.assert_allclose(img[mask], ref.numpy(), rtol=1e-5, atol=1e-6)
+    assert np.all(img[~mask] == 0)
+    # with the object's own sphere the keys differ: the re-normalisation matters
+    own = rendered_key_image(model, obj, (obj.center, obj.radius), ren)
+    assert np.abs(own[mask] - img[mask]).max() > 1e-3
+
+
+def test_crop_embedding_pictures_draws_pixels_inside_visible_mask():
+    pytest.importorskip("moderngl")
+    from surfemb_core.geometry.pose import Pose
+    from surfemb_core.models import SurfEmbModel
+    from surfemb_core.objects import load_bop_models
+    from surfemb_core.render.renderer import get_renderer
+    from surfemb_core.viz.embeddings import crop_embedding_pictures
+
+    obj = load_bop_models(ASSETS)[1]
+    K = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])
+    pose = Pose(np.eye(3), np.array([0.0, 0.0, 5.0 * obj.radius]) - obj.center)
+    renderer = get_renderer()
+    full = renderer.render_object(obj, K, pose, 160, 120).mask
+    ys, xs = np.nonzero(full)
+    visible = full & (np.arange(160)[None, :] < np.median(xs))      # left half visible
+    rgb = np.repeat(np.where(full[..., None], 200, 30), 3, -1).astype(np.uint8)
+    torch.manual_seed(0)
+    model = SurfEmbModel([1], width=0.125, mlp_hidden_features=32)
+    box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    out = crop_embedding_pictures(model, obj, (obj.center, obj.radius), rgb, K, box, pose,
+                                  renderer, res=64, tta=False, n_samples=500, n_pixels=4,
+                                  rng=np.random.default_rng(1), visible_mask=visible)
+    assert out is not None and len(out.pixels) == 4
+    Minv = np.linalg.inv(out.K_crop @ np.linalg.inv(K))              # crop -> image pixels
+    for u, v in out.pixels:
+        x, y, _ = Minv @ [u, v, 1.0]
+        assert visible[int(round(y)), int(round(x))] or visible[int(y), int(x)]
+    assert set(out.pictures) == {"crop", "mask", "query", "keys", "dist_0", "dist_1", "dist_2",
+                                 "dist_3", "sheet"}
+    assert out.pictures["keys"].shape == (64, 64, 3)
