@@ -375,3 +375,18 @@ def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
             mesh, obj_id, str(e.get("name") or mesh_path.stem), info, source=path
         )
     return dict(sorted(out.items()))
+    return load_objects_yaml(path)
+
+
+def load_objects(path: str | Path) -> dict[int, ObjectModel]:
+    """Objects from a BOP models folder (:func:`load_bop_models`) or an objects YAML
+    (:func:`load_objects_yaml`), whichever ``path`` is.
+
+    Returns:
+        ``{obj_id: ObjectModel}`` sorted by id.
+
+    Raises:
+        MissingFileError, MalformedFileError, MeshError: as the two loaders.
+    """
+    p = Path(path)
+    return load_bop_models(p) if p.is_dir() else load_objects_yaml(p)
