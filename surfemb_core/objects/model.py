@@ -375,7 +375,7 @@ def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
             mesh, obj_id, str(e.get("name") or mesh_path.stem), info, source=path
         )
     return dict(sorted(out.items()))
-    return load_objects_yaml(path)
+
 
 
 def load_objects(path: str | Path) -> dict[int, ObjectModel]:
