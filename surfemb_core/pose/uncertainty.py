@@ -1,0 +1,545 @@
+"""What the correspondence distributions say about the uncertainty of a pose estimate.
+
+Two products, both computed after :meth:`PoseEstimator.estimate` from its ``PoseEstimate``:
+
+**Distinct hypotheses** (:func:`distinct_hypotheses`): the ``k`` best pose hypotheses that are
+not the same pose, best first. The first one is the estimate's final (refined) pose, standing
+for hypothesis 0, from which it was refined; the others are hypotheses 1, 2, ... in score order
+(only hypotheses with a finite score; with ``EstimatorConfig.score_all=False`` hypotheses that
+cannot beat the best one are not scored, so the lower ranks are drawn from the scored subset
+only). Walking down the list, a hypothesis is merged into the first kept one it is *equivalent*
+to, else kept. Two poses ``A`` and ``B`` are equivalent when
+
+* (near-duplicate, always) ``max_i ||A x_i - B x_i|| < merge_distance * d`` over a fixed
+  subset ``x_i`` of the surface samples (the MSSD without symmetries, ``d`` the diameter;
+  default 0.1 d, BOP's MSSD correctness threshold); or
+* (known symmetries given as ``(S, 4, 4)`` transforms) ``min_s max_i ||A x_i - B S_s x_i||
+  < merge_distance * d`` (the MSSD of BOP); or
+* (no symmetry annotation: judged from the object itself) their *visible surfaces* coincide in
+  the camera frame and carry the same keys. Let ``V_A`` be the samples facing the camera at
+  ``A`` (``n . x < 0``), ``A V_A`` their camera points. The visible-surface distance is
+  ``max(q90_i min_j ||A v_i - B w_j||, q90_j min_i ||B w_j - A v_i||)`` over ``v in V_A``,
+  ``w in V_B`` (90th percentiles of the nearest-neighbour distances, so grazing samples at the
+  silhouette do not decide), and it must be below ``merge_distance * d``. The key check asks
+  the SurfEmb keys of the matched samples to agree: ``mean_i ||k(v_i) - k(w_nn(i))||^2 <
+  key_tolerance * E||k_a - k_b||^2`` (the denominator: twice the keys' total variance, the
+  mean squared distance of two random samples' keys; default tolerance 0.5). The key model
+  gives visually indistinguishable surface points similar keys, so a geometric symmetry that
+  the texture breaks (keys differ) is not merged, while one the object's appearance respects
+  is, without any annotation.
+
+**Pose covariance** (:func:`pose_covariance`): a 6 x 6 covariance of the final pose in
+``[x, y, z (mm), rx, ry, rz (rad)]`` order: the translation ``t_cam_obj`` and a small rotation
+about the *camera* axes, ``R = exp([r]_x) R_hat`` (the fixed-axis order of ROS'
+``PoseWithCovariance``; the ROS edge converts mm to m). Method ``"hessian"`` (default): the
+Laplace approximation of the refinement likelihood,
+
+    Sigma = (-d^2 L / d theta^2)^-1 at the final pose,  L = n_eff * mean_i log p(c_i | q(pi(c_i))),
+
+with the refinement objective of :mod:`surfemb_core.pose.refine` (the samples visible at the
+final pose, queries and softmax denominators sampled bilinearly), ``theta`` its six
+parameters (rotation scaled by the object radius, so all six are mm), the Hessian by central
+differences of the analytic gradient with a step of ``step_px`` pixels (``step_px * z / f`` mm;
+the objective is piecewise bilinear, so this is the curvature smoothed over about a pixel),
+and ``n_eff`` the number of distinct crop pixels the visible samples project to (each pixel's
+query counted as one observation; the samples are denser than the pixels). The information
+matrix is symmetrised and eigendecomposed; each covariance eigenvalue ``1 / lambda`` is
+clipped to ``[floor^2, cap^2]`` (``lambda <= 0``, a flat or saddle direction, gives ``cap^2``),
+with ``floor = min_std_px * z / f`` mm and ``cap = max_std_diameters * d`` mm in ``theta``
+space (rotation: ``cap / radius`` rad, 2 rad at the default of one diameter), then mapped to
+the output order by the exact linearisation of the refinement's parametrisation. Method
+``"spread"`` (also the fallback when fewer than ``min_points`` samples are visible or the
+Hessian is not finite): the second moment of the ``spread_top`` best scored hypotheses'
+offsets from the final pose, ``(t_i - t_hat, log(R_i R_hat^T))``, with the same floor and cap
+(the cap alone when there are fewer than two). The result is always finite, symmetric and
+positive definite.
+
+Weak points (see docs/python_api.md): the pixels are treated as independent observations,
+so for a smooth query image the Hessian covariance is optimistic (``inflation`` scales it);
+the visible set is fixed at the final pose; after an RGB-D depth adjustment the depth is set by
+the sensor, which the RGB likelihood does not know about.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from surfemb_core.errors import ConfigError, ShapeError
+from surfemb_core.geometry.pose import Pose
+from surfemb_core.pose.config import EstimatorConfig
+from surfemb_core.pose.refine import RefineProblem, denominator_image, visible_points
+from surfemb_core.pose.types import CropObservation, ObjectSurface, PoseEstimate
+
+__all__ = [
+    "PoseAlternative",
+    "PoseCovariance",
+    "distinct_hypotheses",
+    "estimate_pose_covariance",
+    "pose_covariance",
+]
+
+
+# ---------------------------------------------------------------------------- distinct hypotheses
+@dataclass(frozen=True)
+class PoseAlternative:
+    """One distinct pose hypothesis.
+
+    Attributes:
+        pose: the pose, millimetres (for rank 0: the estimate's final, refined pose).
+        score: total score ``s_M / log 2 + s_C / log |S|`` of the hypothesis (rank 0: of
+            hypothesis 0, before refinement).
+        mask_score: its ``s_M``, nats.
+        corr_score: its ``s_C``, nats.
+        index: index of the hypothesis in ``PoseEstimate.hypotheses``.
+        n_merged: hypotheses merged into this one (near-duplicates and equivalent poses)
+            among those examined.
+        refined: True for the estimate's refined pose (rank 0 of a refined estimate).
+    """
+
+    pose: Pose
+    score: float
+    mask_score: float
+    corr_score: float
+    index: int
+    n_merged: int = 0
+    refined: bool = False
+
+
+def _subset(n: int, m: int) -> np.ndarray:
+    if n <= m:
+        return np.arange(n)
+    return np.linspace(0, n - 1, m).round().astype(np.int64)
+
+
+def _as_np(x, dtype=np.float64) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy().astype(dtype)
+    return np.asarray(x, dtype=dtype)
+
+
+def _check_syms(symmetries) -> np.ndarray | None:
+    if symmetries is None:
+        return None
+    s = np.asarray(symmetries, dtype=np.float64)
+    if s.ndim != 3 or s.shape[1:] != (4, 4) or s.shape[0] == 0 or not np.all(np.isfinite(s)):
+        raise ShapeError(f"symmetries must be finite (S, 4, 4) transforms, got shape {s.shape}")
+    if not any(np.allclose(S, np.eye(4)) for S in s):
+        s = np.concatenate([np.eye(4)[None], s])
+    return s
+
+
+def distinct_hypotheses(
+    estimate: PoseEstimate,
+    surface: ObjectSurface,
+    k: int,
+    symmetries: np.ndarray | None = None,
+    merge_distance: float = 0.1,
+    key_tolerance: float = 0.5,
+    n_points: int = 256,
+    max_candidates: int = 300,
+) -> list[PoseAlternative]:
+    """The top-``k`` distinct pose hypotheses of an estimate, best first.
+
+    Near-duplicates and symmetry-equivalent poses are merged (rules in the module docstring).
+
+    Args:
+        estimate: the estimator's result (``[]`` is returned when it has no pose).
+        surface: the object's surface samples (points mm, normals, keys, diameter mm).
+        k: at most this many alternatives (>= 1); fewer when fewer are distinct.
+        symmetries: optional (S, 4, 4) symmetry transforms, mm (for example
+            ``Symmetries.transforms(continuous_step_deg=5)``); the identity is added when
+            missing. None: equivalence judged from the visible surface and its keys.
+        merge_distance: equivalence threshold, fraction of the diameter (> 0).
+        key_tolerance: key agreement threshold of the annotation-free rule, fraction of the
+            mean squared key distance of random sample pairs (> 0).
+        n_points: surface samples (an even subset) used for the distances.
+        max_candidates: hypotheses examined at most (including the final pose).
+
+    Returns:
+        A list of at most ``k`` ``PoseAlternative``, sorted by score (rank 0 is the final pose).
+
+    Raises:
+        ConfigError: a threshold or count is out of range.
+        ShapeError: ``symmetries`` is not an (S, 4, 4) array.
+    """
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+        raise ConfigError(f"k must be an int >= 1, got {k!r}")
+    for name, v in (("merge_distance", merge_distance), ("key_tolerance", key_tolerance)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ConfigError(f"{name} must be a positive number, got {v!r}")
+    if n_points < 4 or max_candidates < 1:
+        raise ConfigError(f"n_points must be >= 4 and max_candidates >= 1, got "
+                          f"{n_points}, {max_candidates}")  # fmt: skip
+    syms = _check_syms(symmetries)
+    if estimate.pose is None:
+        return []
+    hyps = estimate.hypotheses
+    sub = _subset(surface.n_points, n_points)
+    pts = _as_np(surface.points)[sub]  # (n, 3) mm
+    nrm = _as_np(surface.normals)[sub]
+    keys = _as_np(surface.keys)[sub]
+    key_ms = 2.0 * float(keys.var(axis=0).sum()) + 1e-12  # E ||k_a - k_b||^2, random pairs
+    thr = merge_distance * surface.diameter
+    sym_pts = None if syms is None else np.einsum("sij,nj->sni", syms[:, :3, :3], pts) + syms[
+        :, None, :3, 3
+    ]  # (S, n, 3)
+
+    # candidates: the final pose for hypothesis 0, then hypotheses 1.. with a finite score
+    R_list = [estimate.pose.R_cam_obj]
+    t_list = [estimate.pose.t_cam_obj]
+    idx_list = [0]
+    fin = np.nonzero(np.isfinite(hyps.score))[0] if len(hyps) else np.zeros(0, dtype=np.int64)
+    fin = fin[fin > 0]
+    fin = fin[np.argsort(-hyps.score[fin], kind="stable")][: max_candidates - 1]
+    for i in fin:
+        R_list.append(hyps.R_cam_obj[i])
+        t_list.append(hyps.t_cam_obj[i])
+        idx_list.append(int(i))
+    R_all = np.asarray(R_list, dtype=np.float64)  # (N, 3, 3)
+    t_all = np.asarray(t_list, dtype=np.float64)  # (N, 3)
+    cam = np.einsum("bij,nj->bni", R_all, pts) + t_all[:, None]  # (N, n, 3) camera points
+
+    def score_of(j: int) -> tuple[float, float, float]:
+        i = idx_list[j]
+        if len(hyps) == 0:
+            return float(estimate.score), math.nan, math.nan
+        return float(hyps.score[i]), float(hyps.mask_score[i]), float(hyps.corr_score[i])
+
+    visible_cache: dict[int, tuple[np.ndarray, np.ndarray, cKDTree]] = {}
+
+    def visible(j: int) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+        if j not in visible_cache:
+            n_cam = nrm @ R_all[j].T
+            v = np.nonzero(np.sum(n_cam * cam[j], axis=1) < 0)[0]
+            if v.size == 0:
+                v = np.arange(pts.shape[0])
+            visible_cache[j] = (cam[j, v], keys[v], cKDTree(cam[j, v]))
+        return visible_cache[j]
+
+    def equivalent(a: int, b: int) -> bool:
+        if syms is not None:
+            # || A x - B S x || in the camera frame, min over symmetries of the max over points
+            Bs = np.einsum("ij,snj->sni", R_all[b], sym_pts) + t_all[b]
+            return float(np.linalg.norm(Bs - cam[a][None], axis=-1).max(axis=1).min()) < thr
+        pa, ka, ta = visible(a)
+        pb, kb, tb = visible(b)
+        dab, nn_ab = tb.query(pa)
+        dba, _ = ta.query(pb)
+        if max(np.quantile(dab, 0.9), np.quantile(dba, 0.9)) >= thr:
+            return False
+        return float(np.mean(np.sum((ka - kb[nn_ab]) ** 2, axis=1))) < key_tolerance * key_ms
+
+    kept: list[int] = []
+    merged: list[int] = []
+    for j in range(R_all.shape[0]):
+        if kept:
+            # near-duplicates of a kept pose (vectorised), then the equivalence rule
+            dup = np.linalg.norm(cam[kept] - cam[j][None], axis=-1).max(axis=1) < thr
+            hit = int(np.argmax(dup)) if dup.any() else -1
+            if hit < 0:
+                for m, a in enumerate(kept):
+                    if equivalent(a, j):
+                        hit = m
+                        break
+            if hit >= 0:
+                merged[hit] += 1
+                continue
+        if len(kept) == k:
+            break
+        kept.append(j)
+        merged.append(0)
+    out = []
+    for j, n_m in zip(kept, merged):
+        s, s_m, s_c = score_of(j)
+        out.append(
+            PoseAlternative(
+                pose=Pose(R_all[j], t_all[j]),
+                score=s,
+                mask_score=s_m,
+                corr_score=s_c,
+                index=idx_list[j],
+                n_merged=n_m,
+                refined=bool(j == 0 and estimate.refined),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------------- covariance
+@dataclass(frozen=True)
+class PoseCovariance:
+    """A pose covariance and how it was obtained.
+
+    Attributes:
+        covariance: (6, 6) float64 ``[x, y, z (mm), rx, ry, rz (rad)]``: translation of
+            ``t_cam_obj`` and a rotation ``R = exp([r]_x) R_hat`` about the camera axes.
+        method: ``"hessian"`` or ``"spread"`` (what was used, after any fallback).
+        n_points: visible surface samples in the likelihood (hessian), or hypotheses used
+            (spread).
+        n_eff: observations the total log-likelihood counts (distinct pixels; hessian only).
+        n_clipped: eigenvalues moved to the floor or the cap.
+        information: (6, 6) float64 symmetrised ``-d^2 L / d theta^2`` in the refinement's
+            parameters (rotation scaled by the radius, all mm), or None for ``"spread"``.
+        reason: why the fallback was used, else None.
+    """
+
+    covariance: np.ndarray
+    method: str
+    n_points: int
+    n_eff: int
+    n_clipped: int
+    information: np.ndarray | None = None
+    reason: str | None = None
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def theta_jacobian(t_hat: np.ndarray, centroid: np.ndarray, radius: float) -> np.ndarray:
+    """d[x, y, z, rx, ry, rz] / d theta of the refinement parametrisation at theta = 0.
+
+    ``theta = (radius * omega, delta)``; ``R = exp(omega) R_hat``,
+    ``t = exp(omega) (t_hat - centroid) + centroid + delta`` (see ``RefineProblem.pose``), so
+    ``dt = delta - [t_hat - centroid]_x omega`` and ``dr = omega``.
+
+    Returns:
+        (6, 6) float64 ``J`` with ``Sigma_out = J Sigma_theta J^T``.
+    """
+    J = np.zeros((6, 6))
+    J[:3, :3] = -_skew(np.asarray(t_hat) - np.asarray(centroid)) / radius
+    J[:3, 3:] = np.eye(3)
+    J[3:, :3] = np.eye(3) / radius
+    return J
+
+
+@dataclass(frozen=True)
+class _Problem:
+    prob: RefineProblem
+    n_eff: int
+    J: np.ndarray
+    floor: float
+    cap: float
+
+
+def _clip_cov(cov_theta: np.ndarray, floor: float, cap: float) -> tuple[np.ndarray, int]:
+    c = 0.5 * (cov_theta + cov_theta.T)
+    lam, V = np.linalg.eigh(c)
+    cl = np.clip(lam, floor**2, cap**2)
+    n = int(np.sum(np.abs(cl - lam) > 1e-12 * np.maximum(np.abs(lam), 1e-300)))
+    return (V * cl) @ V.T, n
+
+
+def build_likelihood(
+    obs: CropObservation,
+    surface: ObjectSurface,
+    pose: Pose,
+    config: EstimatorConfig | None = None,
+    visibility_tol: float = 0.05,
+) -> tuple[RefineProblem, int] | None:
+    """The refinement objective of :mod:`surfemb_core.pose.refine`, set up at ``pose``.
+
+    The same construction as ``refine_pose`` (visible samples at the pose, their keys, the
+    bilinear query and denominator images), so that ``theta = 0`` is ``pose``.
+
+    Args:
+        obs: the crop (full-resolution queries, ``K_crop``).
+        surface: the object's samples and keys.
+        pose: the pose to linearise at, mm.
+        config: estimator settings for ``refine_norm_keys``, ``refine_norm_stride``,
+            ``refine_max_points``, ``chunk_*`` (default ``EstimatorConfig()``).
+        visibility_tol: z-buffer tolerance, fraction of the diameter (as in refinement).
+
+    Returns:
+        (problem, n_eff) with ``n_eff`` the distinct pixels the visible samples project to, or
+        None when fewer than 3 samples are visible.
+    """
+    cfg = config or EstimatorConfig()
+    queries = torch.as_tensor(_as_np(obs.queries, np.float32))
+    points = torch.as_tensor(_as_np(surface.points, np.float32))
+    normals = torch.as_tensor(_as_np(surface.normals, np.float32))
+    keys = torch.as_tensor(_as_np(surface.keys, np.float32))
+    h, w, _ = queries.shape
+    K = np.asarray(obs.K_crop, dtype=np.float64)
+    R0, t0 = pose.R_cam_obj, pose.t_cam_obj
+    vis = visible_points(R0, t0, points, normals, K, h, w, tol=visibility_tol * surface.diameter)
+    if vis.numel() < 3:
+        return None
+    if vis.numel() > cfg.refine_max_points:
+        vis = vis[torch.linspace(0, vis.numel() - 1, cfg.refine_max_points).long()]
+    p = points[vis].double()
+    cam = p @ torch.from_numpy(R0).T + torch.from_numpy(t0)
+    z = cam[:, 2].clamp_min(1e-6)
+    px = (K[0, 0] * cam[:, 0] + K[0, 1] * cam[:, 1]) / z + K[0, 2]
+    py = K[1, 1] * cam[:, 1] / z + K[1, 2]
+    n_eff = int(torch.unique(px.round().long() * (h + w + 1) + py.round().long()).numel())
+    margin = max(4, int(0.1 * max(h, w)))
+    box = (
+        int(max(0, math.floor(float(px.min())) - margin)),
+        int(max(0, math.floor(float(py.min())) - margin)),
+        int(min(w - 1, math.ceil(float(px.max())) + margin)),
+        int(min(h - 1, math.ceil(float(py.max())) + margin)),
+    )
+    lse = denominator_image(
+        queries, keys, box, cfg.refine_norm_keys, cfg.refine_norm_stride, cfg.chunk_pixels,
+        cfg.chunk_keys,
+    )  # fmt: skip
+    img = torch.cat([queries, -lse[..., None]], dim=-1)  # (H, W, E + 1)
+    img = torch.nn.functional.pad(img.permute(2, 0, 1), (0, 1, 0, 1), mode="replicate")
+    img = img.permute(1, 2, 0)
+    image = torch.stack([img[:-1, :-1], img[:-1, 1:], img[1:, :-1], img[1:, 1:]], dim=2)
+    centroid = cam.mean(dim=0)
+    kv = keys[vis]
+    prob = RefineProblem(
+        y=cam - centroid,
+        centroid=centroid,
+        keys=torch.cat([kv, kv.new_ones(kv.shape[0], 1)], dim=1),
+        image=image.reshape(h * w, 4, -1),
+        K=K,
+        h=h,
+        w=w,
+        scale=0.5 * surface.diameter,
+    )
+    return prob, n_eff
+
+
+def _hessian(prob: RefineProblem, step: float) -> np.ndarray:
+    """Central differences of the analytic gradient at theta = 0: (6, 6) of -mean log p."""
+    H = np.zeros((6, 6))
+    for j in range(6):
+        d = np.zeros(6)
+        d[j] = step
+        H[:, j] = (prob.objective(d)[1] - prob.objective(-d)[1]) / (2 * step)
+    return 0.5 * (H + H.T)
+
+
+def _spread(
+    estimate: PoseEstimate, top: int, J: np.ndarray, floor: float, cap: float
+) -> tuple[np.ndarray, int, int]:
+    hyps = estimate.hypotheses
+    pose = estimate.pose
+    fin = np.nonzero(np.isfinite(hyps.score))[0] if len(hyps) else np.zeros(0, dtype=np.int64)
+    fin = fin[np.argsort(-hyps.score[fin], kind="stable")][:top]
+    Ji = np.linalg.inv(J)
+    if fin.size < 2:
+        cov_theta = np.eye(6) * cap**2
+        n_cl = 6
+    else:
+        dt = hyps.t_cam_obj[fin] - pose.t_cam_obj
+        dr = Rotation.from_matrix(hyps.R_cam_obj[fin] @ pose.R_cam_obj.T).as_rotvec()
+        D = np.concatenate([dt, dr], axis=1)  # (n, 6) output-space offsets
+        cov_out = D.T @ D / fin.size
+        cov_theta, n_cl = _clip_cov(Ji @ cov_out @ Ji.T, floor, cap)
+    out = J @ cov_theta @ J.T
+    return 0.5 * (out + out.T), int(fin.size), n_cl
+
+
+def estimate_pose_covariance(
+    obs: CropObservation,
+    surface: ObjectSurface,
+    estimate: PoseEstimate,
+    config: EstimatorConfig | None = None,
+    method: str = "hessian",
+    step_px: float = 1.0,
+    min_std_px: float = 0.01,
+    max_std_diameters: float = 1.0,
+    min_points: int = 20,
+    spread_top: int = 20,
+    inflation: float = 1.0,
+) -> PoseCovariance:
+    """Covariance of the estimate's final pose (method and formulas: module docstring).
+
+    Args:
+        obs: the crop the estimate was made from.
+        surface: the object's surface samples and keys.
+        estimate: a ``PoseEstimate`` with a pose.
+        config: the estimator's settings (denominator image and point budget of the
+            likelihood; default ``EstimatorConfig()``).
+        method: ``"hessian"`` (falls back to ``"spread"`` when unusable) or ``"spread"``.
+        step_px: finite-difference step of the Hessian, pixels (> 0).
+        min_std_px: standard-deviation floor, pixels at the object's depth (> 0).
+        max_std_diameters: standard-deviation cap, object diameters (> floor).
+        min_points: fewest visible samples for the Hessian.
+        spread_top: best hypotheses used by ``"spread"``.
+        inflation: factor on the Hessian covariance (> 0; 1: independent pixels).
+
+    Returns:
+        A ``PoseCovariance``; ``covariance`` is (6, 6) float64, finite, symmetric, positive
+        definite, ``[x, y, z (mm), rx, ry, rz (rad)]``.
+
+    Raises:
+        ConfigError: bad method or parameter.
+        ShapeError: the estimate has no pose.
+    """
+    if method not in ("hessian", "spread"):
+        raise ConfigError(f"method must be 'hessian' or 'spread', got {method!r}")
+    positive = {"step_px": step_px, "min_std_px": min_std_px,
+                "max_std_diameters": max_std_diameters, "inflation": inflation}  # fmt: skip
+    for name, v in positive.items():
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ConfigError(f"{name} must be a positive number, got {v!r}")
+    if estimate.pose is None:
+        raise ShapeError(f"the estimate has no pose ({estimate.failure}); no covariance")
+    pose = estimate.pose
+    K = np.asarray(obs.K_crop, dtype=np.float64)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    radius = 0.5 * surface.diameter
+    # the object's depth: of the surface centre (robust to a few visible points)
+    z = float(pose.transform(_as_np(surface.points).mean(axis=0, keepdims=True))[0, 2])
+    z = max(z, 1e-6)
+    px_mm = z / f
+    floor = min_std_px * px_mm
+    cap = max_std_diameters * surface.diameter
+    if cap <= floor:
+        raise ConfigError(f"max_std_diameters={max_std_diameters} is below the floor")
+    reason = None
+    if method == "hessian":
+        built = build_likelihood(obs, surface, pose, config)
+        if built is None or built[0].y.shape[0] < min_points:
+            reason = f"fewer than {min_points} visible surface samples"
+        else:
+            prob, n_eff = built
+            J = theta_jacobian(pose.t_cam_obj, prob.centroid.cpu().numpy(), radius)
+            H = _hessian(prob, step_px * px_mm)
+            if not np.all(np.isfinite(H)):
+                reason = "non-finite Hessian"
+            else:
+                info = n_eff * H
+                lam, V = np.linalg.eigh(info)
+                with np.errstate(divide="ignore"):
+                    c = np.where(lam > 0, inflation / np.where(lam > 0, lam, 1.0), np.inf)
+                cl = np.clip(c, floor**2, cap**2)
+                n_cl = int(np.sum(cl != c))
+                out = J @ ((V * cl) @ V.T) @ J.T
+                return PoseCovariance(
+                    0.5 * (out + out.T), "hessian", int(prob.y.shape[0]), n_eff, n_cl, info
+                )
+    centroid = pose.t_cam_obj + pose.R_cam_obj @ _as_np(surface.points).mean(axis=0)
+    J = theta_jacobian(pose.t_cam_obj, centroid, radius)
+    cov, n_used, n_cl = _spread(estimate, spread_top, J, floor, cap)
+    return PoseCovariance(cov, "spread", n_used, 0, n_cl, None, reason)
+
+
+def pose_covariance(
+    obs: CropObservation,
+    surface: ObjectSurface,
+    estimate: PoseEstimate,
+    config: EstimatorConfig | None = None,
+    **kwargs,
+) -> np.ndarray:
+    """(6, 6) covariance ``[x, y, z (mm), rx, ry, rz (rad)]`` of the estimate's final pose.
+
+    The matrix of :func:`estimate_pose_covariance` (same arguments).
+
+    Example:
+        >>> res = PoseEstimator(cfg).estimate(obs, surface, gen)
+        >>> cov = pose_covariance(obs, surface, res, cfg)   # mm^2, rad^2
+        >>> cov_ros = cov.copy(); cov_ros[:3] /= 1e3; cov_ros[:, :3] /= 1e3  # m^2 at the ROS edge
+    """
+    return estimate_pose_covariance(obs, surface, estimate, config, **kwargs).covariance
