@@ -16,6 +16,7 @@ from surfemb_core.geometry.rotations import (
     matrix_to_quaternion,
     quaternion_to_matrix,
     random_rotations,
+    rotation_about_axis,
     rotation_angle,
 )
 
@@ -33,6 +34,7 @@ __all__ = [
     "project",
     "quaternion_to_matrix",
     "random_rotations",
+    "rotation_about_axis",
     "rotation_angle",
     "training_crop",
     "warp_crop",

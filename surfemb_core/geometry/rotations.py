@@ -27,6 +27,7 @@ __all__ = [
     "matrix_to_quaternion",
     "quaternion_to_matrix",
     "random_rotations",
+    "rotation_about_axis",
     "rotation_angle",
 ]
 
@@ -82,6 +83,32 @@ def axis_angle_to_matrix(rotvec):
     B = xp.where(small, 0.5 - t2 / 24, (1 - xp.cos(t)) / t2_safe)
     Kx = _skew(r, xp)
     return eye + A[..., None, None] * Kx + B[..., None, None] * (Kx @ Kx)
+
+
+def rotation_about_axis(axis, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` radians about ``axis`` (any non-zero length): Rodrigues' formula.
+
+    Args:
+        axis: (3,) direction, normalised here.
+        angle: radians (right-handed about ``axis``).
+
+    Returns:
+        (3, 3) float64 rotation matrix.
+
+    Raises:
+        ShapeError: the axis is not 3 finite numbers of non-zero length.
+
+    Example:
+        >>> np.round(rotation_about_axis([0.0, 0.0, 2.0], np.pi / 2) @ [1.0, 0.0, 0.0], 6).tolist()
+        [0.0, 1.0, 0.0]
+    """
+    a = np.asarray(axis, dtype=np.float64)
+    if a.shape != (3,):
+        raise ShapeError(f"axis must have shape (3,), got {a.shape}")
+    n = float(np.linalg.norm(a))
+    if not np.isfinite(n) or n < 1e-12:
+        raise ShapeError(f"axis must be a non-zero finite vector, got {a.tolist()}")
+    return axis_angle_to_matrix(a * (float(angle) / n))
 
 
 def _torch_eye(like):

@@ -1,38 +1,41 @@
-"""Object symmetries in the BOP ``models_info.json`` convention.
+"""Object symmetries in the BOP ``models_info.json`` convention, discretised as the toolkit does.
 
 A symmetry ``S`` (4, 4) maps the object onto itself, ``x' = S[:3, :3] @ x + S[:3, 3]`` (mm),
 so the poses ``T_cam_obj`` and ``T_cam_obj @ S`` render the same image. BOP stores discrete
 symmetries as row-major 4x4 lists (translation in mm) and continuous ones as an axis and an
 offset (a point on the axis, mm).
+
+:func:`bop_symmetry_transforms` is the project's one discretisation, the BOP toolkit's
+``misc.get_symmetry_transformations(model_info, max_sym_disc_step)`` (the evaluation uses it
+with ``max_sym_disc_step = 0.01``):
+
+* the discrete set is the identity followed by the listed discrete symmetries;
+* each continuous symmetry gives ``n = ceil(pi / max_sym_disc_step)`` rotations by
+  ``i * 2 pi / n`` for ``i = 0 .. n - 1`` (so ``i = 0``, the identity, is included; 315
+  rotations about 1.14 degrees apart for 0.01) about the axis line through ``offset``:
+  ``R = rot(axis, angle)``, ``t = offset - R @ offset``; several continuous symmetries are
+  concatenated (each contributes its own ``i = 0``);
+* the result composes every continuous rotation with every discrete symmetry,
+  ``T = T_cont @ T_disc``, discrete-major (``T[d * C + c]``); without continuous symmetries it
+  is the discrete set. The first transform is always the identity.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from surfemb_core.errors import ConfigError, MalformedFileError
+from surfemb_core.errors import ConfigError, MalformedFileError, ShapeError
+from surfemb_core.geometry.rotations import rotation_about_axis
 
-
-def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix (3, 3) float64 of ``angle`` radians about the unit ``axis`` (3,)."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    x, y, z = a
-    c, s = math.cos(angle), math.sin(angle)
-    C = 1.0 - c
-    return np.array(
-        [
-            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-        ]
-    )
+#: The BOP19 evaluation's ``max_sym_disc_step``: the largest fraction of the diameter that the
+#: vertex furthest from a continuous symmetry's axis may travel between two discretised rotations.
+BOP_MAX_SYM_DISC_STEP = 0.01
 
 
 class ContinuousSymmetry(NamedTuple):
@@ -48,7 +51,7 @@ class ContinuousSymmetry(NamedTuple):
 
     def rotation(self, angle: float) -> np.ndarray:
         """(4, 4) float64 transform: rotation by ``angle`` radians about the axis line."""
-        R = axis_angle_matrix(self.axis, angle)
+        R = rotation_about_axis(self.axis, angle)
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = self.offset - R @ self.offset
@@ -73,33 +76,35 @@ class Symmetries:
     def is_symmetric(self) -> bool:
         return len(self.discrete) > 0 or len(self.continuous) > 0
 
-    def transforms(self, continuous_step_deg: float = 1.0) -> np.ndarray:
-        """All symmetry transforms, discretised as the BOP toolkit does.
+    def transforms(self, continuous_step_deg: float | None = None,
+                   max_sym_disc_step: float | None = None) -> np.ndarray:
+        """All symmetry transforms, discretised by :func:`bop_symmetry_transforms`.
 
-        Each continuous symmetry is sampled at ``n = ceil(360 / continuous_step_deg)`` equal
-        angles ``2 pi i / n``; every discrete symmetry (identity included) is composed with every
-        sampled continuous rotation: ``S = C @ D``. Unlike the BOP toolkit, whose sampling of a
-        continuous symmetry starts at ``i = 1``, the identity is always part of the result (it
-        comes first).
+        Give at most one of the two steps; with neither, the BOP19 evaluation's
+        ``max_sym_disc_step = 0.01`` (315 rotations per continuous symmetry).
 
         Args:
-            continuous_step_deg: largest angular step between samples of a continuous symmetry,
-                degrees, > 0.
+            continuous_step_deg: largest angle between two rotations of a continuous symmetry,
+                degrees, > 0: ``n = ceil(360 / continuous_step_deg)`` rotations (the toolkit's
+                rule with ``max_sym_disc_step = pi / n``).
+            max_sym_disc_step: the toolkit's parameter, in (0, 1].
 
         Returns:
             (N, 4, 4) float64 transforms in mm, ``N >= 1``, the first one the identity.
+
+        Raises:
+            ConfigError: a step out of range, or both given.
         """
-        if not continuous_step_deg > 0:
-            raise ConfigError(f"continuous_step_deg must be > 0, got {continuous_step_deg}")
-        disc = [np.eye(4)] + [np.asarray(d, dtype=np.float64) for d in self.discrete]
-        cont = [np.eye(4)]
-        if self.continuous:
-            n = int(math.ceil(360.0 / continuous_step_deg - 1e-9))
-            for sym in self.continuous:
-                for i in range(1, n):
-                    cont.append(sym.rotation(2.0 * math.pi * i / n))
-        out = [C @ D for D in disc for C in cont]
-        return np.stack(out)
+        if continuous_step_deg is not None and max_sym_disc_step is not None:
+            raise ConfigError("give continuous_step_deg or max_sym_disc_step, not both")
+        if continuous_step_deg is not None:
+            if not continuous_step_deg > 0:
+                raise ConfigError(f"continuous_step_deg must be > 0, got {continuous_step_deg}")
+            n_steps = int(math.ceil(360.0 / continuous_step_deg - 1e-9))
+        else:
+            n_steps = _toolkit_steps(BOP_MAX_SYM_DISC_STEP if max_sym_disc_step is None
+                                     else max_sym_disc_step)
+        return _discretise(self.discrete, self.continuous, n_steps)
 
     @classmethod
     def from_info(cls, info: Mapping | None, source: str | Path = "<models_info>") -> Symmetries:
@@ -169,3 +174,70 @@ def symmetries_from_lists(
         {"symmetries_discrete": discrete or [], "symmetries_continuous": continuous or []},
         source="<arguments>",
     )
+
+
+def _toolkit_steps(max_sym_disc_step: float) -> int:
+    """The toolkit's ``discrete_steps_count = ceil(pi / max_sym_disc_step)``."""
+    if not (0.0 < float(max_sym_disc_step) <= 1.0):
+        raise ConfigError(f"max_sym_disc_step must be in (0, 1], got {max_sym_disc_step}")
+    return int(math.ceil(math.pi / float(max_sym_disc_step)))
+
+
+def _continuous_fields(sym) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(sym, Mapping):
+        axis, offset = sym["axis"], sym.get("offset", (0.0, 0.0, 0.0))
+    elif hasattr(sym, "axis"):
+        axis, offset = sym.axis, getattr(sym, "offset", (0.0, 0.0, 0.0))
+    else:
+        axis, offset = sym
+    return (np.asarray(axis, dtype=np.float64).reshape(3),
+            np.asarray(offset, dtype=np.float64).reshape(3))
+
+
+def _discretise(discrete, continuous, n_steps: int) -> np.ndarray:
+    """The toolkit's combination (module docstring) with ``n_steps`` rotations per axis."""
+    disc = [np.eye(4)]
+    if discrete is not None and len(discrete) > 0:
+        arr = np.asarray(discrete, dtype=np.float64).reshape(-1, 16).reshape(-1, 4, 4)
+        if not np.all(np.isfinite(arr)):
+            raise ShapeError("symmetries_discrete has non-finite entries")
+        disc.extend(arr)
+    cont: list[np.ndarray] = []
+    step = 2.0 * math.pi / n_steps
+    for sym in continuous or ():
+        axis, offset = _continuous_fields(sym)
+        for i in range(n_steps):
+            T = np.eye(4)
+            T[:3, :3] = rotation_about_axis(axis, i * step)
+            T[:3, 3] = offset - T[:3, :3] @ offset
+            cont.append(T)
+    disc_arr = np.stack(disc)  # (D, 4, 4)
+    if not cont:
+        return disc_arr
+    cont_arr = np.stack(cont)  # (C, 4, 4)
+    # every continuous rotation after every discrete symmetry: (D, C, 4, 4) -> (D * C, 4, 4)
+    return np.einsum("cij,djk->dcik", cont_arr, disc_arr).reshape(-1, 4, 4)
+
+
+def bop_symmetry_transforms(
+    discrete: np.ndarray | Sequence[Sequence[float]] | None = None,
+    continuous: Iterable | None = None,
+    max_sym_disc_step: float = BOP_MAX_SYM_DISC_STEP,
+) -> np.ndarray:
+    """The symmetry set of the BOP toolkit's ``get_symmetry_transformations`` (module docstring).
+
+    Args:
+        discrete: (S, 4, 4) or (S, 16) homogeneous transforms, translation mm; may be empty.
+            The identity is always added first (do not list it).
+        continuous: iterable of ``(axis (3,), offset (3,) mm)`` pairs, ``{"axis", "offset"}``
+            dicts or objects with ``axis`` and ``offset`` attributes (``ContinuousSymmetry``).
+        max_sym_disc_step: fraction of the diameter, in (0, 1] (BOP19: 0.01).
+
+    Returns:
+        (N, 4, 4) float64 transforms in the object frame (mm), the identity first.
+
+    Raises:
+        ConfigError: ``max_sym_disc_step`` out of range. ShapeError: non-finite discrete
+        entries or a zero axis.
+    """
+    return _discretise(discrete, continuous, _toolkit_steps(max_sym_disc_step))

@@ -22,6 +22,7 @@ import numpy as np
 
 from surfemb_core.data.synth.config import SynthConfig
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.geometry.rotations import random_rotations
 
 #: Redraws of an instance whose bounding sphere overlaps an already placed one too much.
 MAX_PLACEMENT_TRIES = 30
@@ -48,18 +49,6 @@ def sample_intrinsics(rng: np.random.Generator, cfg: SynthConfig) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A rotation uniform on SO(3) (normalised Gaussian quaternion), (3, 3) float64."""
-    q = rng.standard_normal(4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def sample_poses(rng: np.random.Generator, centers: np.ndarray, radii: np.ndarray,
                  diameters: np.ndarray, K: np.ndarray, cfg: SynthConfig) -> list[Pose | None]:
     """Poses of instances floating in a cluster in front of the camera (see module docstring).
@@ -84,7 +73,7 @@ def sample_poses(rng: np.random.Generator, centers: np.ndarray, radii: np.ndarra
     placed_r: list[float] = []
     poses: list[Pose | None] = []
     for i in range(len(radii)):
-        R = random_rotation(rng)
+        R = random_rotations(1, rng)[0]
         pose = None
         for _ in range(MAX_PLACEMENT_TRIES):
             uv = cluster + rng.standard_normal(2) * spread

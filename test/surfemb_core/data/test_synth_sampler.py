@@ -44,17 +44,17 @@ def test_intrinsics_in_range():
     assert np.all(Ks[:, 0, 1] == 0) and np.all(Ks[:, 2] == [0, 0, 1])
 
 
-def test_rotations_uniform_on_so3():
-    rng = np.random.default_rng(1)
-    Rs = np.array([ss.random_rotation(rng) for _ in range(4000)])
-    assert np.allclose(Rs @ Rs.transpose(0, 2, 1), np.eye(3), atol=1e-12)
-    assert np.allclose(np.linalg.det(Rs), 1.0)
-    # a uniform rotation sends z to a uniform direction on the sphere: mean ~0, cov ~ I/3
-    z = Rs[:, :, 2]
-    assert np.all(np.abs(z.mean(0)) < 0.05)
-    assert np.allclose(np.cov(z.T), np.eye(3) / 3, atol=0.03)
-    # rotation angle density of the Haar measure: E[trace] = 0
-    assert abs(np.trace(Rs, axis1=1, axis2=2).mean()) < 0.05
+def test_poses_use_the_shared_uniform_rotation_draw():
+    """Rotations come from ``geometry.random_rotations`` (its uniformity is tested there)."""
+    from surfemb_core.geometry.rotations import random_rotations
+
+    cfg = SynthConfig()
+    K = ss.sample_intrinsics(np.random.default_rng(0), cfg)
+    poses = ss.sample_poses(np.random.default_rng(3), np.zeros((1, 3)), np.array([40.0]),
+                            np.array([80.0]), K, cfg)
+    rng = np.random.default_rng(3)
+    rng.uniform(size=2)                                   # the cluster centre comes first
+    np.testing.assert_array_equal(poses[0].R_cam_obj, random_rotations(1, rng)[0])
 
 
 def test_poses_in_view_with_sizes_and_limited_overlap():

@@ -30,9 +30,9 @@ K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
 
 
 def _rot(axis, angle):
-    from surfemb_core.eval.symmetry import axis_angle_matrix
+    from surfemb_core.geometry.rotations import rotation_about_axis
 
-    return axis_angle_matrix(np.asarray(axis, dtype=np.float64), angle)
+    return rotation_about_axis(np.asarray(axis, dtype=np.float64), angle)
 
 
 #: per image: list of (obj_id, pose)

@@ -19,24 +19,17 @@ from surfemb_core.eval.metrics import (
 )
 from surfemb_core.eval.recall import mspd_thresholds_px, mssd_thresholds_mm
 from surfemb_core.eval.symmetry import (
-    axis_angle_matrix,
     bop_symmetry_transforms,
     symmetries_from_info,
 )
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.geometry.rotations import random_rotations, rotation_about_axis
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return random_rotations(1, rng)[0]
 
 
 @pytest.fixture
@@ -100,14 +93,14 @@ def test_continuous_symmetry_gives_zero_mssd():
     n_steps = math.ceil(math.pi / 0.01)
     assert syms.shape == (n_steps, 4, 4)  # BOP toolkit rule: 315 rotations, identity first
     np.testing.assert_allclose(syms[0], np.eye(4), atol=1e-12)
-    gt = Pose(axis_angle_matrix(np.array([1.0, 2.0, 0.5]), 0.7), np.array([0, 0, 700.0]))
+    gt = Pose(rotation_about_axis(np.array([1.0, 2.0, 0.5]), 0.7), np.array([0, 0, 700.0]))
     # a turn by one of the discretised angles: exactly zero
     T = syms[37]
     est = Pose.from_matrix(gt.as_matrix() @ T)
     assert mssd(est, gt, cyl, syms) == pytest.approx(0.0, abs=1e-9)
     # any turn about the axis: below the discretisation bound (0.01 x diameter of the rim)
     Rz = np.eye(4)
-    Rz[:3, :3] = axis_angle_matrix(np.array([0, 0, 1.0]), 1.2345)
+    Rz[:3, :3] = rotation_about_axis(np.array([0, 0, 1.0]), 1.2345)
     est2 = Pose.from_matrix(gt.as_matrix() @ Rz)
     assert mssd(est2, gt, cyl, syms) < 0.01 * 66.0
     assert mssd(est2, gt, cyl, None) > 30.0

@@ -8,8 +8,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from surfemb_core.errors import ConfigError, MalformedFileError
+from surfemb_core.geometry.rotations import rotation_about_axis
 from surfemb_core.objects import Symmetries, make_object
-from surfemb_core.objects.symmetry import axis_angle_matrix
 
 
 def _flip_z():
@@ -50,7 +50,7 @@ def test_continuous_steps_and_offset():
 def test_discrete_times_continuous_as_bop_toolkit():
     """BOP's rule: for each discrete D (identity first) and continuous C: S = C @ D."""
     D = _flip_z()
-    D[:3, :3] = axis_angle_matrix([1.0, 0.0, 0.0], np.pi)  # 180 deg about x (flips z)
+    D[:3, :3] = rotation_about_axis([1.0, 0.0, 0.0], np.pi)  # 180 deg about x (flips z)
     D[:3, 3] = [0.0, 0.0, 4.0]
     info = {
         "symmetries_discrete": [D.reshape(-1).tolist()],
@@ -59,7 +59,7 @@ def test_discrete_times_continuous_as_bop_toolkit():
     T = Symmetries.from_info(info).transforms(continuous_step_deg=90.0)
     assert T.shape == (8, 4, 4)
     C1 = np.eye(4)
-    C1[:3, :3] = axis_angle_matrix([0, 0, 1], np.pi / 2)
+    C1[:3, :3] = rotation_about_axis([0, 0, 1], np.pi / 2)
     assert np.allclose(T[1], C1)
     assert np.allclose(T[4], D) and np.allclose(T[5], C1 @ D)
 
@@ -98,3 +98,78 @@ def test_info_roundtrip():
     }
     again = Symmetries.from_info(Symmetries.from_info(info).to_info())
     assert np.allclose(again.transforms(30.0), Symmetries.from_info(info).transforms(30.0))
+
+
+def _toolkit_get_symmetry_transformations(model_info, max_sym_disc_step):
+    """The BOP toolkit's ``misc.get_symmetry_transformations``, written out independently
+    (plain loops, the toolkit's ``transform.rotation_matrix`` formula)."""
+    def rotation_matrix(angle, direction):
+        d = np.asarray(direction, float)[:3]
+        d = d / np.sqrt(np.dot(d, d))
+        sina, cosa = np.sin(angle), np.cos(angle)
+        R = np.diag([cosa, cosa, cosa]) + np.outer(d, d) * (1.0 - cosa)
+        d = d * sina
+        R += np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+        return R
+
+    trans_disc = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
+    for sym in model_info.get("symmetries_discrete", []):
+        m = np.reshape(sym, (4, 4))
+        trans_disc.append({"R": m[:3, :3], "t": m[:3, 3].reshape((3, 1))})
+    trans_cont = []
+    for sym in model_info.get("symmetries_continuous", []):
+        axis = np.array(sym["axis"])
+        offset = np.array(sym["offset"]).reshape((3, 1))
+        n = int(np.ceil(np.pi / max_sym_disc_step))
+        step = 2.0 * np.pi / n
+        for i in range(0, n):
+            R = rotation_matrix(i * step, axis)
+            trans_cont.append({"R": R, "t": -R.dot(offset) + offset})
+    trans = []
+    for td in trans_disc:
+        if trans_cont:
+            for tc in trans_cont:
+                trans.append({"R": tc["R"].dot(td["R"]), "t": tc["R"].dot(td["t"]) + tc["t"]})
+        else:
+            trans.append(td)
+    out = np.tile(np.eye(4), (len(trans), 1, 1))
+    for k, tr in enumerate(trans):
+        out[k, :3, :3], out[k, :3, 3] = tr["R"], tr["t"][:, 0]
+    return out
+
+
+@pytest.mark.parametrize("step", [0.01, 0.05, 0.3])
+def test_discretisation_equals_the_toolkit_rule(step):
+    """One discretisation, the toolkit's: i from 0, n = ceil(pi / step), T = C @ D."""
+    from surfemb_core.eval.symmetry import object_symmetry_transforms, symmetries_from_info
+    from surfemb_core.objects.symmetry import bop_symmetry_transforms
+
+    D = np.eye(4)
+    D[:3, :3] = rotation_about_axis([1.0, 0.0, 0.0], np.pi)
+    D[:3, 3] = [0.0, 0.0, 4.0]
+    info = {"symmetries_discrete": [D.reshape(-1).tolist()],
+            "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1.0, 2.0, 0.0]},
+                                      {"axis": [0.0, 0.6, 0.8], "offset": [0.0, 0.0, 3.0]}]}
+    ref = _toolkit_get_symmetry_transformations(info, step)
+    n = int(np.ceil(np.pi / step))
+    assert ref.shape == (2 * 2 * n, 4, 4)
+    ours = bop_symmetry_transforms(info["symmetries_discrete"], info["symmetries_continuous"],
+                                   step)
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(symmetries_from_info(info, step), ref, rtol=0, atol=1e-12)
+    sym = Symmetries.from_info(info)
+    np.testing.assert_allclose(sym.transforms(max_sym_disc_step=step), ref, rtol=0, atol=1e-12)
+    obj = type("Obj", (), {"symmetries": sym})()
+    np.testing.assert_allclose(object_symmetry_transforms(obj, step), ref, rtol=0, atol=1e-12)
+    assert np.allclose(ours[0], np.eye(4))
+
+
+def test_default_is_the_bop19_set():
+    info = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    T = Symmetries.from_info(info).transforms()
+    assert T.shape == (315, 4, 4)                          # ceil(pi / 0.01)
+    np.testing.assert_allclose(T, _toolkit_get_symmetry_transformations(info, 0.01), atol=1e-12)
+    with pytest.raises(ConfigError):
+        Symmetries().transforms(continuous_step_deg=5.0, max_sym_disc_step=0.01)
+    with pytest.raises(ConfigError):
+        Symmetries().transforms(max_sym_disc_step=0.0)

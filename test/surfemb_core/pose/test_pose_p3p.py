@@ -3,25 +3,13 @@
 import numpy as np
 import torch
 
+from surfemb_core.geometry.rotations import random_rotations
 from surfemb_core.pose.p3p import p3p_solutions, p4p_select, solve_quartic
-
-
-def _random_rotations(n: int, g: torch.Generator) -> torch.Tensor:
-    q = torch.nn.functional.normalize(torch.randn(n, 4, generator=g, dtype=torch.float64), dim=1)
-    w, x, y, z = q.unbind(1)
-    return torch.stack(
-        [
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        dim=1,
-    )
 
 
 def _problem(n: int, seed: int):
     g = torch.Generator().manual_seed(seed)
-    R = _random_rotations(n, g)
+    R = random_rotations(n, g, dtype=torch.float64)
     t = torch.randn(n, 3, generator=g, dtype=torch.float64) * 30
     t[:, 2] += 600.0
     X = torch.randn(n, 4, 3, generator=g, dtype=torch.float64) * 50.0

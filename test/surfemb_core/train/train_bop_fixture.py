@@ -14,23 +14,13 @@ import numpy as np
 ASSETS = Path(__file__).resolve().parents[3] / "surfemb_core" / "assets" / "objects"
 
 
-def _rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def write_toy_bop(root: Path, n_scenes: int = 1, n_images: int = 3, size: int = 160,
                   obj_ids=(1, 2, 3), seed: int = 0, split: str = "train_pbr") -> Path:
     """Write ``root/models`` and ``root/<split>/<scene>/...``; returns ``root``."""
     from surfemb_core.bop import io as bop_io
     from surfemb_core.bop.io import InstanceGT, InstanceInfo, SceneCamera
     from surfemb_core.geometry.pose import Pose
+    from surfemb_core.geometry.rotations import random_rotations
     from surfemb_core.objects.model import load_bop_models
     from surfemb_core.render.renderer import Renderer
     from surfemb_core.render.scene import Material, SceneObject, SceneSpec
@@ -52,7 +42,7 @@ def write_toy_bop(root: Path, n_scenes: int = 1, n_images: int = 3, size: int = 
                 ang = 2 * np.pi * (k / len(obj_ids)) + rng.uniform(-0.3, 0.3)
                 z = rng.uniform(480, 560)
                 xy = np.array([np.cos(ang), np.sin(ang)]) * rng.uniform(35, 60)
-                R = _rotation(rng)
+                R = random_rotations(1, rng)[0]
                 t = np.array([xy[0], xy[1], z]) - R @ obj.center
                 color = rng.uniform(0.3, 1.0, 3)
                 insts.append(SceneObject(obj, Pose(R, t), Material(base_color=color)))
