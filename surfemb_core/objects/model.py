@@ -322,20 +322,25 @@ def load_bop_models(models_dir: str | Path) -> dict[int, ObjectModel]:
     return out
 
 
-def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
-    """Load the objects listed in a YAML file (see ``config/objects_demo.yaml``).
+@dataclass(frozen=True)
+class ObjectsConfig:
+    """What :func:`load_objects_config` read from an objects YAML.
 
-    Format: ``objects: [{id, name, mesh, units, diameter?, symmetries_discrete?,
-    symmetries_continuous?}]``; ``mesh`` is absolute or relative to the YAML file.
-
-    Raises:
-        MissingFileError: YAML or mesh missing.
-        MalformedFileError: bad YAML or a bad field (names the file, field and value).
-        MeshError: unknown units or an unusable mesh.
+    Attributes:
+        objects: obj_id -> ObjectModel of every object that loaded, sorted by id.
+        class_ids: detector class id (str) -> obj_id, for the objects that loaded (each
+            entry's ``class_ids``; default: its id as a string and its name).
+        errors: object name (or ``objects[i]`` when it has none) -> why it did not load.
     """
+
+    objects: dict[int, ObjectModel]
+    class_ids: dict[str, int]
+    errors: dict[str, str]
+
+
+def _read_objects_doc(path: Path) -> list:
     import yaml
 
-    path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "objects YAML")
     try:
@@ -345,37 +350,102 @@ def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
     entries = doc.get("objects") if isinstance(doc, dict) else None
     if not isinstance(entries, list):
         raise MalformedFileError(path, f"expected a list, got {entries!r}", "objects")
+    return entries
+
+
+def _load_objects_entry(
+    path: Path, i: int, e: object, taken: Mapping[int, ObjectModel]
+) -> tuple[ObjectModel, list[str]]:
+    """One entry of an objects YAML -> (ObjectModel, its detector class ids)."""
+    where = f"objects[{i}]"
+    if not isinstance(e, dict):
+        raise MalformedFileError(path, f"expected a mapping, got {e!r}", where)
+    for req in ("id", "mesh"):
+        if req not in e:
+            raise MalformedFileError(path, "missing", f"{where}.{req}")
+    try:
+        obj_id = int(e["id"])
+    except (TypeError, ValueError) as err:
+        raise MalformedFileError(path, f"not an integer: {e['id']!r}", f"{where}.id") from err
+    if obj_id in taken:
+        raise MalformedFileError(path, f"duplicate id {obj_id}", f"{where}.id")
+    units = e.get("units", "mm")
+    if units not in UNIT_SCALE_TO_MM:
+        raise MalformedFileError(
+            path, f"unknown units {units!r} (mm, cm or m)", f"{where}.units"
+        )
+    mesh_path = Path(str(e["mesh"]))
+    if not mesh_path.is_absolute():
+        mesh_path = (path.parent / mesh_path).resolve()
+    info = {
+        k: e[k] for k in ("diameter", "symmetries_discrete", "symmetries_continuous") if k in e
+    }
+    name = str(e.get("name") or mesh_path.stem)
+    class_ids = e.get("class_ids", [str(obj_id), name])
+    if not isinstance(class_ids, list) or not all(
+        isinstance(c, (str, int)) and not isinstance(c, bool) for c in class_ids
+    ):
+        raise MalformedFileError(
+            path, "expected a list of strings or integers", f"{where}.class_ids", class_ids
+        )
+    mesh = load_mesh(mesh_path, units)
+    obj = make_object(mesh, obj_id, name, info, source=path)
+    return obj, [str(c) for c in class_ids]
+
+
+def load_objects_config(path: str | Path) -> ObjectsConfig:
+    """Load an objects YAML object by object: a bad object is reported, the others load.
+
+    Same format as :func:`load_objects_yaml`, plus an optional per-object ``class_ids`` list:
+    the detector class ids (strings; integers are turned into strings) that mean this object.
+
+    Raises:
+        MissingFileError: the YAML is missing.
+        MalformedFileError: the YAML is unreadable or has no ``objects`` list (a bad entry is
+            only listed in ``errors``).
+    """
+    path = Path(path)
+    entries = _read_objects_doc(path)
+    objects: dict[int, ObjectModel] = {}
+    class_ids: dict[str, int] = {}
+    errors: dict[str, str] = {}
+    for i, e in enumerate(entries):
+        label = str(e.get("name") or f"objects[{i}]") if isinstance(e, dict) else f"objects[{i}]"
+        try:
+            obj, cids = _load_objects_entry(path, i, e, objects)
+        except (MalformedFileError, MissingFileError, MeshError) as err:
+            errors[label if label not in errors else f"{label} (objects[{i}])"] = str(err)
+            log.warning("%s: object %s not loaded: %s", path, label, err)
+            continue
+        clash = [c for c in cids if c in class_ids]
+        if clash:
+            errors[label] = (f"{path}: objects[{i}].class_ids {clash} already name object "
+                             f"{class_ids[clash[0]]}")
+            continue
+        objects[obj.obj_id] = obj
+        class_ids.update({c: obj.obj_id for c in cids})
+    return ObjectsConfig(dict(sorted(objects.items())), class_ids, errors)
+
+
+def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
+    """Load the objects listed in a YAML file (see ``config/objects_demo.yaml``).
+
+    Format: ``objects: [{id, name, mesh, units, diameter?, symmetries_discrete?,
+    symmetries_continuous?, class_ids?}]``; ``mesh`` is absolute or relative to the YAML file.
+    Strict: the first bad object raises (:func:`load_objects_config` skips and reports it).
+
+    Raises:
+        MissingFileError: YAML or mesh missing.
+        MalformedFileError: bad YAML or a bad field (names the file, field and value).
+        MeshError: unknown units or an unusable mesh.
+    """
+    path = Path(path)
+    entries = _read_objects_doc(path)
     out: dict[int, ObjectModel] = {}
     for i, e in enumerate(entries):
-        where = f"objects[{i}]"
-        if not isinstance(e, dict):
-            raise MalformedFileError(path, f"expected a mapping, got {e!r}", where)
-        for req in ("id", "mesh"):
-            if req not in e:
-                raise MalformedFileError(path, "missing", f"{where}.{req}")
-        try:
-            obj_id = int(e["id"])
-        except (TypeError, ValueError) as err:
-            raise MalformedFileError(path, f"not an integer: {e['id']!r}", f"{where}.id") from err
-        if obj_id in out:
-            raise MalformedFileError(path, f"duplicate id {obj_id}", f"{where}.id")
-        units = e.get("units", "mm")
-        if units not in UNIT_SCALE_TO_MM:
-            raise MalformedFileError(
-                path, f"unknown units {units!r} (mm, cm or m)", f"{where}.units"
-            )
-        mesh_path = Path(str(e["mesh"]))
-        if not mesh_path.is_absolute():
-            mesh_path = (path.parent / mesh_path).resolve()
-        info = {
-            k: e[k] for k in ("diameter", "symmetries_discrete", "symmetries_continuous") if k in e
-        }
-        mesh = load_mesh(mesh_path, units)
-        out[obj_id] = make_object(
-            mesh, obj_id, str(e.get("name") or mesh_path.stem), info, source=path
-        )
+        obj, _ = _load_objects_entry(path, i, e, out)
+        out[obj.obj_id] = obj
     return dict(sorted(out.items()))
-
 
 
 def load_objects(path: str | Path) -> dict[int, ObjectModel]:

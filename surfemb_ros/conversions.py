@@ -1,0 +1,458 @@
+"""Conversions between ROS 2 messages and the core's numpy / dataclass types (written once).
+
+Every message <-> array conversion of the package lives here: the node, the bag tools and the
+tests use these functions, never their own copies.
+
+Units: the core works in millimetres; ROS messages carry metres. The conversion happens here and
+nowhere else (``pose_to_msg``, ``covariance_to_msg``, ``frame_result_to_*``).
+
+Images (``sensor_msgs/Image``): :func:`image_to_numpy` returns a **read-only view** of the
+message's buffer when no conversion is needed (row padding through ``step`` is handled with a
+strided view; a copy is made only to swap bytes when ``is_bigendian`` differs from this machine).
+Supported encodings: ``rgb8``, ``bgr8``, ``rgba8``, ``bgra8``, ``mono8``, ``mono16``, ``16UC1``,
+``32FC1``. The node accepts ``rgb8``, ``bgr8`` and ``mono8`` colour and ``16UC1`` (mm) or
+``32FC1`` (m) depth.
+
+Camera info: ``K`` of ``CameraInfo.k``; with ``rectified=True`` the left 3x3 block of
+``CameraInfo.p`` (the intrinsics of the rectified image, which is what ``image_rect`` topics
+need). The distortion is not applied: feed rectified images, or images whose distortion is
+negligible.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from geometry_msgs.msg import (
+    Point,
+    Pose,
+    PoseArray,
+    PoseStamped,
+    PoseWithCovariance,
+    Quaternion,
+    Transform,
+    TransformStamped,
+    Vector3,
+)
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+from vision_msgs.msg import (
+    BoundingBox3D,
+    Detection2D,
+    Detection2DArray,
+    Detection3D,
+    Detection3DArray,
+    ObjectHypothesisWithPose,
+)
+
+from surfemb_core.errors import IntrinsicsError, SurfEmbError
+from surfemb_core.geometry.pose import Pose as CorePose
+from surfemb_core.geometry.pose import check_K
+from surfemb_core.pipeline import BoxDetection, FrameResult, InstanceResult
+
+__all__ = [
+    "COLOR_ENCODINGS",
+    "DEPTH_ENCODINGS",
+    "MessageError",
+    "K_to_camera_info",
+    "camera_info_to_K",
+    "color_to_rgb",
+    "covariance_to_msg",
+    "depth_to_mm",
+    "detections2d_from_msg",
+    "detections2d_to_msg",
+    "frame_result_to_detection3d_array",
+    "frame_result_to_pose_array",
+    "image_to_numpy",
+    "msg_to_pose",
+    "numpy_to_image",
+    "pose_to_msg",
+    "pose_to_transform",
+]
+
+MM_PER_M = 1000.0
+
+#: encoding -> (numpy dtype (native byte order), channels)
+ENCODINGS: dict[str, tuple[np.dtype, int]] = {
+    "rgb8": (np.dtype(np.uint8), 3),
+    "bgr8": (np.dtype(np.uint8), 3),
+    "rgba8": (np.dtype(np.uint8), 4),
+    "bgra8": (np.dtype(np.uint8), 4),
+    "mono8": (np.dtype(np.uint8), 1),
+    "8UC1": (np.dtype(np.uint8), 1),
+    "8UC3": (np.dtype(np.uint8), 3),
+    "mono16": (np.dtype(np.uint16), 1),
+    "16UC1": (np.dtype(np.uint16), 1),
+    "32FC1": (np.dtype(np.float32), 1),
+}
+COLOR_ENCODINGS = ("rgb8", "bgr8", "mono8")
+DEPTH_ENCODINGS = ("16UC1", "32FC1")
+_LITTLE = sys.byteorder == "little"
+
+
+class MessageError(SurfEmbError, ValueError):
+    """A message cannot be used; the text names the field and the value."""
+
+
+# --------------------------------------------------------------------------- images
+def image_to_numpy(msg: Image) -> tuple[np.ndarray, str]:
+    """An ``Image`` as an (H, W) or (H, W, C) array, without copying when possible.
+
+    Args:
+        msg: the image; ``step`` (bytes per row) may exceed ``width x channels x itemsize``
+            (row padding); ``is_bigendian`` is honoured for multi-byte types.
+
+    Returns:
+        (array, encoding): a read-only view of ``msg.data`` (a copy only when bytes must be
+        swapped), dtype per the encoding (uint8, uint16 or float32), and the encoding string.
+
+    Raises:
+        MessageError: unknown encoding, zero size, ``step`` too small, or ``data`` shorter than
+            ``step x height`` (each message names the field and value).
+    """
+    enc = str(msg.encoding)
+    if enc not in ENCODINGS:
+        raise MessageError(f"encoding {enc!r} is not supported (supported: {sorted(ENCODINGS)})")
+    dtype, ch = ENCODINGS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h <= 0 or w <= 0:
+        raise MessageError(f"image size height={h} width={w} is empty")
+    row = w * ch * dtype.itemsize
+    if step < row:
+        raise MessageError(f"step={step} is less than width x channels x bytes = {row}")
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    need = step * (h - 1) + row
+    if buf.size < need:
+        raise MessageError(
+            f"data has {buf.size} bytes, height={h} x step={step} needs at least {need}"
+        )
+    big = bool(msg.is_bigendian)
+    isz = dtype.itemsize
+    dt = dtype.newbyteorder(">" if big else "<") if isz > 1 else dtype
+    if step % isz == 0:  # zero-copy: a (strided when padded) view of the buffer
+        flat = np.frombuffer(msg.data, dtype=dt, count=need // isz)
+        arr = np.lib.stride_tricks.as_strided(
+            flat, shape=(h, w, ch), strides=(step, ch * isz, isz), writeable=False)
+    else:  # odd step for a multi-byte type: gather the rows (copy)
+        rows = np.stack([buf[r * step: r * step + row] for r in range(h)])
+        arr = rows.view(dt).reshape(h, w, ch)
+    if isz > 1 and big == _LITTLE:
+        arr = arr.astype(dtype)  # to native byte order (copy)
+    if ch == 1:
+        arr = arr[:, :, 0]
+    return arr, enc
+
+
+def color_to_rgb(arr: np.ndarray, encoding: str) -> np.ndarray:
+    """A colour image array (from :func:`image_to_numpy`) as (H, W, 3) uint8 RGB.
+
+    ``rgb8`` is returned as is (a view), ``bgr8`` / ``bgra8`` / ``rgba8`` reordered, ``mono8``
+    replicated to three channels.
+
+    Raises:
+        MessageError: an encoding that is not a colour encoding.
+    """
+    if encoding in ("rgb8", "8UC3"):
+        return arr
+    if encoding == "bgr8":
+        return np.ascontiguousarray(arr[:, :, ::-1])
+    if encoding == "rgba8":
+        return np.ascontiguousarray(arr[:, :, :3])
+    if encoding == "bgra8":
+        return np.ascontiguousarray(arr[:, :, 2::-1])
+    if encoding in ("mono8", "8UC1"):
+        return np.repeat(arr[:, :, None], 3, axis=2)
+    raise MessageError(f"encoding {encoding!r} is not a colour encoding (rgb8, bgr8, mono8)")
+
+
+def depth_to_mm(arr: np.ndarray, encoding: str) -> np.ndarray:
+    """A depth image array as (H, W) float32 millimetres, 0 where invalid.
+
+    ``16UC1`` / ``mono16`` are millimetres (0 invalid); ``32FC1`` is metres (NaN, inf, 0 and
+    negative values invalid).
+
+    Raises:
+        MessageError: an encoding that is not a depth encoding.
+    """
+    if encoding in ("16UC1", "mono16"):
+        return arr.astype(np.float32)
+    if encoding == "32FC1":
+        mm = arr.astype(np.float32) * np.float32(MM_PER_M)
+        mm[~np.isfinite(mm) | (mm < 0)] = 0.0
+        return mm
+    raise MessageError(f"encoding {encoding!r} is not a depth encoding (16UC1 mm, 32FC1 m)")
+
+
+def numpy_to_image(array: np.ndarray, encoding: str, header: Header | None = None) -> Image:
+    """An (H, W) or (H, W, C) array as an ``Image`` (native byte order, no row padding).
+
+    Raises:
+        MessageError: unknown encoding, or an array whose dtype / channels do not fit it.
+    """
+    if encoding not in ENCODINGS:
+        raise MessageError(
+            f"encoding {encoding!r} is not supported (supported: {sorted(ENCODINGS)})"
+        )
+    dtype, ch = ENCODINGS[encoding]
+    a = np.asarray(array)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.ndim != 3 or a.shape[2] != ch or a.dtype != dtype:
+        raise MessageError(
+            f"array {a.shape} {a.dtype} does not fit encoding {encoding} ({ch} x {dtype})"
+        )
+    msg = Image()
+    if header is not None:
+        msg.header = header
+    msg.height, msg.width = int(a.shape[0]), int(a.shape[1])
+    msg.encoding = encoding
+    msg.is_bigendian = 0 if _LITTLE else 1
+    msg.step = int(a.shape[1] * ch * dtype.itemsize)
+    msg.data = np.ascontiguousarray(a).tobytes()
+    return msg
+
+
+# --------------------------------------------------------------------------- camera
+def camera_info_to_K(msg: CameraInfo, rectified: bool = False) -> np.ndarray:
+    """(3, 3) float64 intrinsics of a ``CameraInfo``.
+
+    Args:
+        msg: the camera info.
+        rectified: use ``P[:, :3]`` (the rectified image's intrinsics) instead of ``K``.
+
+    Raises:
+        IntrinsicsError: all-zero, non-finite or singular intrinsics (the message says which
+            field).
+    """
+    field = "p" if rectified else "k"
+    vals = np.asarray(msg.p if rectified else msg.k, dtype=np.float64)
+    if vals.size != (12 if rectified else 9):
+        raise IntrinsicsError(f"camera_info.{field} has {vals.size} values")
+    K = vals.reshape(3, 4)[:, :3] if rectified else vals.reshape(3, 3)
+    if not np.any(K):
+        raise IntrinsicsError(f"camera_info.{field} is all zero (uncalibrated camera)")
+    return check_K(K, f"camera_info.{field}")
+
+
+def K_to_camera_info(K: np.ndarray, width: int, height: int,
+                     header: Header | None = None) -> CameraInfo:
+    """A ``CameraInfo`` of an undistorted pinhole camera (``P = [K | 0]``, ``R = I``)."""
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    msg = CameraInfo()
+    if header is not None:
+        msg.header = header
+    msg.width, msg.height = int(width), int(height)
+    msg.distortion_model = "plumb_bob"
+    msg.d = [0.0] * 5
+    msg.k = [float(v) for v in K.reshape(-1)]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    msg.p = [float(v) for v in P.reshape(-1)]
+    return msg
+
+
+# --------------------------------------------------------------------------- detections
+def detections2d_from_msg(
+    msg: Detection2DArray, class_map: Mapping[str, int]
+) -> tuple[list[BoxDetection], list[str]]:
+    """The detections of a ``Detection2DArray`` whose class id names a configured object.
+
+    Each ``Detection2D`` contributes its best-scoring result whose ``class_id`` is in
+    ``class_map`` (the box is ``bbox`` as ``center +- size / 2``; the score that result's).
+    Detections without results or with only unknown class ids are dropped with a warning.
+    Geometric problems (zero size, non-finite, outside the image) are left for the pipeline,
+    which skips such boxes with a reason.
+
+    Returns:
+        (detections in message order, warnings naming the field and value).
+    """
+    out: list[BoxDetection] = []
+    warnings: list[str] = []
+    for i, d in enumerate(msg.detections):
+        best = None
+        unknown = []
+        for r in d.results:
+            cid = str(r.hypothesis.class_id)
+            if cid not in class_map:
+                unknown.append(cid)
+                continue
+            s = float(r.hypothesis.score)
+            if best is None or (math.isfinite(s) and not s <= best[1]):
+                best = (cid, s)
+        if best is None:
+            if not d.results:
+                warnings.append(f"detections[{i}] (id {d.id!r}) has no results (class id)")
+            else:
+                warnings.append(f"detections[{i}].results class_id {unknown[:5]} not in the "
+                                f"objects' class ids {sorted(class_map)[:20]}")
+            continue
+        c = d.bbox.center.position
+        sx, sy = float(d.bbox.size_x), float(d.bbox.size_y)
+        box = np.array([c.x - sx / 2.0, c.y - sy / 2.0, c.x + sx / 2.0, c.y + sy / 2.0])
+        out.append(BoxDetection(class_map[best[0]], box, best[1], str(d.id)))
+    return out, warnings
+
+
+def detections2d_to_msg(
+    detections: Sequence[BoxDetection],
+    header: Header | None = None,
+    class_ids: Mapping[int, str] | None = None,
+) -> Detection2DArray:
+    """A ``Detection2DArray`` of boxes (class id: ``class_ids[obj_id]`` or ``str(obj_id)``)."""
+    arr = Detection2DArray()
+    if header is not None:
+        arr.header = header
+    for d in detections:
+        det = Detection2D()
+        det.header = arr.header
+        det.id = d.det_id
+        b = np.asarray(d.box_xyxy, dtype=np.float64)
+        det.bbox.center.position.x = float((b[0] + b[2]) / 2.0)
+        det.bbox.center.position.y = float((b[1] + b[3]) / 2.0)
+        det.bbox.size_x = float(b[2] - b[0])
+        det.bbox.size_y = float(b[3] - b[1])
+        h = ObjectHypothesisWithPose()
+        h.hypothesis.class_id = (class_ids or {}).get(d.obj_id, str(d.obj_id))
+        h.hypothesis.score = float(d.score)
+        det.results = [h]
+        arr.detections.append(det)
+    return arr
+
+
+# --------------------------------------------------------------------------- poses
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()  # x, y, z, w
+    return -q if q[3] < 0 else q
+
+
+def pose_to_msg(pose: CorePose) -> Pose:
+    """A core ``Pose`` (object -> camera, mm) as a ``geometry_msgs/Pose`` in metres.
+
+    The quaternion has ``w >= 0``.
+    """
+    q = _quat_xyzw(pose.R_cam_obj)
+    t = np.asarray(pose.t_cam_obj, dtype=np.float64) / MM_PER_M
+    return Pose(position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+                orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                       w=float(q[3])))
+
+
+def msg_to_pose(msg: Pose) -> CorePose:
+    """A ``geometry_msgs/Pose`` (metres) as a core ``Pose`` (mm)."""
+    o, p = msg.orientation, msg.position
+    R = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+    return CorePose(R, np.array([p.x, p.y, p.z]) * MM_PER_M)
+
+
+def pose_to_transform(pose: CorePose) -> Transform:
+    """A core ``Pose`` (mm) as a ``geometry_msgs/Transform`` (m): parent camera, child object."""
+    m = pose_to_msg(pose)
+    return Transform(translation=Vector3(x=m.position.x, y=m.position.y, z=m.position.z),
+                     rotation=m.orientation)
+
+
+def covariance_to_msg(cov: np.ndarray | None) -> list[float]:
+    """A (6, 6) covariance ``[x, y, z (mm), rx, ry, rz (rad)]`` as ROS's 36 row-major values in
+    metres and radians (zeros when None)."""
+    if cov is None:
+        return [0.0] * 36
+    c = np.array(cov, dtype=np.float64).reshape(6, 6)
+    s = np.array([1 / MM_PER_M] * 3 + [1.0] * 3)
+    c = c * s[:, None] * s[None, :]
+    c = np.where(np.isfinite(c), c, 0.0)
+    return [float(v) for v in c.reshape(-1)]
+
+
+def _alt_pose_score(alt) -> tuple[CorePose, float] | None:
+    """(pose, score) of one item of ``InstanceResult.alternatives`` (any of the shapes the
+    uncertainty module may return: an object with ``pose`` / ``score``, or a pair)."""
+    if isinstance(alt, tuple) and len(alt) >= 2:
+        pose, score = alt[0], alt[1]
+    else:
+        pose, score = getattr(alt, "pose", None), getattr(alt, "score", float("nan"))
+    if not isinstance(pose, CorePose):
+        return None
+    return pose, float(score)
+
+
+def _bbox3d(obj, pose: CorePose) -> BoundingBox3D:
+    """Mesh-aligned bounding box at ``pose``: centre pose and size, metres."""
+    box = BoundingBox3D()
+    if obj is None:
+        box.center = pose_to_msg(pose)
+        return box
+    v = np.asarray(obj.mesh.vertices, dtype=np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    c_obj = (lo + hi) / 2.0
+    box.center = pose_to_msg(CorePose(pose.R_cam_obj, pose.R_cam_obj @ c_obj + pose.t_cam_obj))
+    size = (hi - lo) / MM_PER_M
+    box.size = Vector3(x=float(size[0]), y=float(size[1]), z=float(size[2]))
+    return box
+
+
+def instance_to_detection3d(
+    inst: InstanceResult, header: Header, objects: Mapping[int, object] | None = None,
+    class_ids: Mapping[int, str] | None = None,
+) -> Detection3D:
+    """One estimated instance as a ``Detection3D``.
+
+    ``results[0]`` is the final (refined) pose with the estimator's score and the covariance;
+    ``results[1:]`` are the other distinct hypotheses (``inst.alternatives`` after the first,
+    which is the best mode itself), best first, without covariance. ``bbox`` is the mesh's
+    axis-aligned box (object frame) at the pose; ``id`` the input detection's id.
+    """
+    obj_id = inst.detection.obj_id
+    cid = (class_ids or {}).get(obj_id, str(obj_id))
+    det = Detection3D()
+    det.header = header
+    det.id = inst.detection.det_id
+    best = ObjectHypothesisWithPose()
+    best.hypothesis.class_id = cid
+    best.hypothesis.score = float(inst.estimate.score)
+    best.pose = PoseWithCovariance(pose=pose_to_msg(inst.pose),
+                                   covariance=covariance_to_msg(inst.covariance))
+    det.results = [best]
+    for alt in inst.alternatives[1:]:
+        ps = _alt_pose_score(alt)
+        if ps is None:
+            continue
+        h = ObjectHypothesisWithPose()
+        h.hypothesis.class_id = cid
+        h.hypothesis.score = ps[1] if math.isfinite(ps[1]) else -1e300
+        h.pose = PoseWithCovariance(pose=pose_to_msg(ps[0]), covariance=[0.0] * 36)
+        det.results.append(h)
+    det.bbox = _bbox3d((objects or {}).get(obj_id), inst.pose)
+    return det
+
+
+def frame_result_to_detection3d_array(
+    result: FrameResult, header: Header, objects: Mapping[int, object] | None = None,
+    class_ids: Mapping[int, str] | None = None,
+) -> Detection3DArray:
+    """Every estimated instance of a frame as a ``Detection3DArray`` (detection order)."""
+    arr = Detection3DArray()
+    arr.header = header
+    arr.detections = [instance_to_detection3d(r, header, objects, class_ids)
+                      for r in result.instances if r.ok]
+    return arr
+
+
+def frame_result_to_pose_array(result: FrameResult, header: Header) -> PoseArray:
+    """One pose (metres) per estimated instance, in detection order."""
+    return PoseArray(header=header, poses=[pose_to_msg(r.pose) for r in result.instances if r.ok])
+
+
+def pose_stamped(pose: CorePose, header: Header) -> PoseStamped:
+    """A ``PoseStamped`` (metres) with the given header."""
+    return PoseStamped(header=header, pose=pose_to_msg(pose))
+
+
+def transform_stamped(pose: CorePose, header: Header, child_frame_id: str) -> TransformStamped:
+    """The object frame ``child_frame_id`` in the camera frame ``header.frame_id`` (metres)."""
+    return TransformStamped(header=header, child_frame_id=child_frame_id,
+                            transform=pose_to_transform(pose))
