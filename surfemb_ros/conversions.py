@@ -64,9 +64,11 @@ __all__ = [
     "covariance_to_msg",
     "depth_to_mm",
     "detections2d_from_msg",
+    "detection3d_array_to_instances",
     "detections2d_to_msg",
     "frame_result_to_detection3d_array",
     "frame_result_to_pose_array",
+    "ground_truth_to_detection3d_array",
     "image_to_numpy",
     "msg_to_pose",
     "numpy_to_image",
@@ -456,3 +458,61 @@ def transform_stamped(pose: CorePose, header: Header, child_frame_id: str) -> Tr
     """The object frame ``child_frame_id`` in the camera frame ``header.frame_id`` (metres)."""
     return TransformStamped(header=header, child_frame_id=child_frame_id,
                             transform=pose_to_transform(pose))
+
+
+# --------------------------------------------------------------------------- ground truth, replay
+def ground_truth_to_detection3d_array(
+    instances: Sequence[tuple[int, CorePose, float]], header: Header,
+    objects: Mapping[int, object] | None = None, class_ids: Mapping[int, str] | None = None,
+) -> Detection3DArray:
+    """Ground-truth instances ``(obj_id, pose (mm), visib_fract)`` as a ``Detection3DArray``.
+
+    The bag format of ``surfemb bag from-bop``: one ``Detection3D`` per instance, in the
+    order given (BOP's ``scene_gt.json`` order); ``id`` is that index; ``results[0]`` has the
+    class id (``class_ids[obj_id]`` or ``str(obj_id)``), **score = the visible fraction** and
+    the pose in metres (zero covariance); ``bbox`` is the mesh's box at the pose (only its
+    centre pose when the object's mesh is not given).
+    """
+    arr = Detection3DArray()
+    arr.header = header
+    for k, (obj_id, pose, visib) in enumerate(instances):
+        det = Detection3D()
+        det.header = header
+        det.id = str(k)
+        h = ObjectHypothesisWithPose()
+        h.hypothesis.class_id = (class_ids or {}).get(int(obj_id), str(int(obj_id)))
+        h.hypothesis.score = float(visib)
+        h.pose = PoseWithCovariance(pose=pose_to_msg(pose), covariance=[0.0] * 36)
+        det.results = [h]
+        det.bbox = _bbox3d((objects or {}).get(int(obj_id)), pose)
+        arr.detections.append(det)
+    return arr
+
+
+def detection3d_array_to_instances(
+    msg: Detection3DArray, class_map: Mapping[str, int]
+) -> tuple[list[tuple[int, CorePose, float, str]], list[str]]:
+    """``(obj_id, pose (mm), score, id)`` of each ``Detection3D``'s first result.
+
+    The inverse of :func:`frame_result_to_detection3d_array` (the final pose and its score)
+    and of :func:`ground_truth_to_detection3d_array` (score = visible fraction). Detections
+    with no result or a class id not in ``class_map`` are dropped with a warning.
+
+    Returns:
+        (instances in message order, warnings).
+    """
+    out: list[tuple[int, CorePose, float, str]] = []
+    warnings: list[str] = []
+    for i, d in enumerate(msg.detections):
+        if not d.results:
+            warnings.append(f"detections[{i}] (id {d.id!r}) has no results")
+            continue
+        r = d.results[0]
+        cid = str(r.hypothesis.class_id)
+        if cid not in class_map:
+            warnings.append(f"detections[{i}].results[0].class_id {cid!r} is not a known "
+                            f"class id ({sorted(class_map)[:20]})")
+            continue
+        out.append((class_map[cid], msg_to_pose(r.pose.pose), float(r.hypothesis.score),
+                    str(d.id)))
+    return out, warnings
