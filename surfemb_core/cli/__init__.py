@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import-checkpoint": ("surfemb_core.cli.import_checkpoint",
                           "convert an authors' SurfEmb checkpoint to the project's format"),
     "demo": ("surfemb_core.cli.demo", "run the demo on the embedded default model"),
+    "bag": ("surfemb_ros.bag.cli",
+            "rosbag2 (MCAP) bags: from-bop, replay through the node, info"),
 }
 
 

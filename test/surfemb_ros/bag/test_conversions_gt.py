@@ -51,7 +51,7 @@ def test_ground_truth_round_trip_and_fields():
     back, warns = detection3d_array_to_instances(msg, {"1": 1, "3": 3})
     assert warns == [] and [b[0] for b in back] == [1, 3, 1]
     assert [b[3] for b in back] == ["0", "1", "2"] and [b[2] for b in back] == [0.75, 0.05, 1.0]
-    for (o, pose, _), (_, got, _, _) in zip(items, back):
+    for (_o, pose, _), (_, got, _, _) in zip(items, back):
         np.testing.assert_allclose(got.t_cam_obj, pose.t_cam_obj, atol=1e-9)
         np.testing.assert_allclose(got.R_cam_obj, pose.R_cam_obj, atol=1e-12)
     # unknown class ids and empty results are dropped with a warning naming them
