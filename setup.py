@@ -26,6 +26,7 @@ setup(
     entry_points={
         "console_scripts": [
             "surfemb = surfemb_core.cli:main",
+            "surfemb_node = surfemb_ros.node:main",
         ],
     },
 )

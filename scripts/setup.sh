@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up surfemb-ros for development and tests: Debian packages, .venv, pinned Python packages,
-# the package itself (editable) and, when none is importable, the vision_msgs interfaces.
+# the package itself (editable) and the interface packages of interfaces/ (vision_msgs, tf2_msgs)
+# that are not importable already.
 #
 # Usage: bash scripts/setup.sh
 # Environment:
@@ -13,7 +14,7 @@
 #
 # Re-running is fast: a stamp in the venv keeps a hash of the requirements files, setup.py /
 # setup.cfg / pyproject.toml / package.xml, interfaces/ and these scripts; when it matches and the
-# venv still imports surfemb_core and vision_msgs, nothing heavy runs.
+# venv still imports rclpy and every interface package of interfaces/, nothing heavy runs.
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -84,7 +85,7 @@ stamp_hash() {
   {
     echo "python=$PYTHON system_ros=$SYSTEM_ROS"
     for f in requirements.txt requirements-ros.txt setup.py setup.cfg pyproject.toml package.xml \
-             scripts/setup.sh scripts/build_vision_msgs.sh; do
+             scripts/setup.sh scripts/build_vision_msgs.sh scripts/build_interfaces.sh; do
       [[ -f "$f" ]] && sha256sum "$f"
     done
     find interfaces -type f -print0 2>/dev/null | LC_ALL=C sort -z | xargs -0 -r sha256sum
@@ -92,8 +93,15 @@ stamp_hash() {
 }
 HASH="$(stamp_hash)"
 
-HEALTH_CHECK='import importlib.util, vision_msgs.msg, rclpy
-assert importlib.util.find_spec("surfemb_core") and importlib.util.find_spec("surfemb_ros")'
+# Every package under interfaces/ must import (e.g. vision_msgs.msg, tf2_msgs.msg).
+INTERFACES=()
+for d in "$REPO"/interfaces/*/; do
+  [[ -f "$d/package.xml" ]] && INTERFACES+=("$(basename "$d")")
+done
+HEALTH_CHECK="import importlib, importlib.util, rclpy
+for pkg in '${INTERFACES[*]}'.split():
+    importlib.import_module(pkg + '.msg')
+assert importlib.util.find_spec('surfemb_core') and importlib.util.find_spec('surfemb_ros')"
 healthy() {
   # Cheap checks that the venv is still usable (a few hundred ms). surfemb_core is located, not
   # imported: a broken module of the project is for the tests to report, not the set-up.
@@ -149,16 +157,13 @@ iso=()
 pip_install --no-deps "${iso[@]}" -e .
 log "  ... $((SECONDS - t)) s"
 
-# ---------------------------------------------------------------- vision_msgs
-if "$PY" -c "import vision_msgs.msg" 2>/dev/null; then
-  where="$("$PY" -c "import vision_msgs, os; print(os.path.dirname(vision_msgs.__file__))")"
-  log "vision_msgs is importable ($where): not building it"
-else
-  log "no importable vision_msgs: building interfaces/vision_msgs into $VENV"
-  t=$SECONDS
-  bash "$REPO/scripts/build_vision_msgs.sh" "$VENV"
-  log "  ... $((SECONDS - t)) s"
-fi
+# ---------------------------------------------------------------- interfaces (vision_msgs, tf2_msgs)
+# build_interfaces.sh builds only the packages that do not import yet (a sourced ROS 2 install
+# may provide some of them).
+log "interface packages: ${INTERFACES[*]}"
+t=$SECONDS
+bash "$REPO/scripts/build_interfaces.sh" "$VENV" "${INTERFACES[@]}"
+log "  ... $((SECONDS - t)) s"
 
 if ! healthy; then
   "$PY" -c "$HEALTH_CHECK" || true

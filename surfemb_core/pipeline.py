@@ -441,6 +441,7 @@ class FramePipeline:
     Attributes:
         class_map: detector class id (str) -> obj_id (filled by :func:`load_pipeline`).
         load_errors: object name -> why it is not served (filled by :func:`load_pipeline`).
+        meshes: obj_id -> (mesh file, units) (filled by :func:`load_pipeline`).
     """
 
     def __init__(
@@ -464,6 +465,7 @@ class FramePipeline:
         self.device = device
         self.class_map: dict[str, int] = {}
         self.load_errors: dict[str, str] = {}
+        self.meshes: dict[int, tuple[Path, str]] = {}
         self._sym_cache: dict[int, np.ndarray | None] = {}
         ids = set(self.surfaces)
         mids = getattr(model, "obj_ids", None)
@@ -714,6 +716,7 @@ def load_pipeline(params: PipelineParams | None = None) -> FramePipeline:
                          p.device)
     pipe.class_map = {c: o for c, o in conf.class_ids.items() if o in surfaces}
     pipe.load_errors = errors
+    pipe.meshes = {i: conf.meshes[i] for i in surfaces if i in conf.meshes}
     for name, why in errors.items():
         log.warning("object %s not served: %s", name, why)
     return pipe
@@ -742,6 +745,7 @@ def oracle_pipeline(
     pipe = FramePipeline(qm, surfaces, est, p.pipeline, conf.objects, p.device)
     pipe.class_map = dict(conf.class_ids)
     pipe.load_errors = dict(conf.errors)
+    pipe.meshes = dict(conf.meshes)
     return pipe
 
 

@@ -11,7 +11,7 @@ import hashlib
 import json
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -331,11 +331,14 @@ class ObjectsConfig:
         class_ids: detector class id (str) -> obj_id, for the objects that loaded (each
             entry's ``class_ids``; default: its id as a string and its name).
         errors: object name (or ``objects[i]`` when it has none) -> why it did not load.
+        meshes: obj_id -> (mesh file, its units) of the objects that loaded (for viewers that
+            load the file themselves, e.g. RViz mesh markers).
     """
 
     objects: dict[int, ObjectModel]
     class_ids: dict[str, int]
     errors: dict[str, str]
+    meshes: dict[int, tuple[Path, str]] = field(default_factory=dict)
 
 
 def _read_objects_doc(path: Path) -> list:
@@ -355,8 +358,8 @@ def _read_objects_doc(path: Path) -> list:
 
 def _load_objects_entry(
     path: Path, i: int, e: object, taken: Mapping[int, ObjectModel]
-) -> tuple[ObjectModel, list[str]]:
-    """One entry of an objects YAML -> (ObjectModel, its detector class ids)."""
+) -> tuple[ObjectModel, list[str], tuple[Path, str]]:
+    """One entry of an objects YAML -> (ObjectModel, its detector class ids, (mesh, units))."""
     where = f"objects[{i}]"
     if not isinstance(e, dict):
         raise MalformedFileError(path, f"expected a mapping, got {e!r}", where)
@@ -390,7 +393,7 @@ def _load_objects_entry(
         )
     mesh = load_mesh(mesh_path, units)
     obj = make_object(mesh, obj_id, name, info, source=path)
-    return obj, [str(c) for c in class_ids]
+    return obj, [str(c) for c in class_ids], (mesh_path, str(units))
 
 
 def load_objects_config(path: str | Path) -> ObjectsConfig:
@@ -409,10 +412,11 @@ def load_objects_config(path: str | Path) -> ObjectsConfig:
     objects: dict[int, ObjectModel] = {}
     class_ids: dict[str, int] = {}
     errors: dict[str, str] = {}
+    meshes: dict[int, tuple[Path, str]] = {}
     for i, e in enumerate(entries):
         label = str(e.get("name") or f"objects[{i}]") if isinstance(e, dict) else f"objects[{i}]"
         try:
-            obj, cids = _load_objects_entry(path, i, e, objects)
+            obj, cids, mesh_file = _load_objects_entry(path, i, e, objects)
         except (MalformedFileError, MissingFileError, MeshError) as err:
             errors[label if label not in errors else f"{label} (objects[{i}])"] = str(err)
             log.warning("%s: object %s not loaded: %s", path, label, err)
@@ -423,8 +427,9 @@ def load_objects_config(path: str | Path) -> ObjectsConfig:
                              f"{class_ids[clash[0]]}")
             continue
         objects[obj.obj_id] = obj
+        meshes[obj.obj_id] = mesh_file
         class_ids.update({c: obj.obj_id for c in cids})
-    return ObjectsConfig(dict(sorted(objects.items())), class_ids, errors)
+    return ObjectsConfig(dict(sorted(objects.items())), class_ids, errors, meshes)
 
 
 def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
@@ -443,7 +448,7 @@ def load_objects_yaml(path: str | Path) -> dict[int, ObjectModel]:
     entries = _read_objects_doc(path)
     out: dict[int, ObjectModel] = {}
     for i, e in enumerate(entries):
-        obj, _ = _load_objects_entry(path, i, e, out)
+        obj, _, _ = _load_objects_entry(path, i, e, out)
         out[obj.obj_id] = obj
     return dict(sorted(out.items()))
 

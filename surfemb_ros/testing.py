@@ -1,0 +1,290 @@
+"""A real rclpy graph around the node, for tests and benchmarks (loopback DDS only).
+
+:class:`NodeGraph` starts, in one rclpy context of its own (``ROS_DOMAIN_ID`` from the
+environment; callers set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` first):
+
+* the :class:`surfemb_ros.node.SurfEmbNode` under test (with a ``pipeline_factory``, e.g. the
+  oracle pipeline of ``surfemb_core.pipeline``);
+* a driver node that publishes ``image``, ``camera_info``, ``detections`` and ``depth`` and
+  subscribes to the node's outputs, ``/diagnostics``, ``/tf`` and ``/rosout``;
+* a multi-threaded executor spinning both in a background thread (:func:`spin_guarded`).
+
+:class:`FrameMessages` renders frames of known objects at known poses with the core's renderer
+and turns them into the four input messages.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from surfemb_core.geometry.pose import Pose
+from surfemb_core.pipeline import FrameInput, synthetic_frame
+
+
+def check_environment() -> None:
+    """Refuse to start rclpy unless discovery stays on this machine."""
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
+        raise RuntimeError("set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (and a ROS_DOMAIN_ID of "
+                           "your own) before starting rclpy")
+
+
+@dataclass
+class FrameMessages:
+    """The four input messages of one frame (depth may be None) and the frame itself."""
+
+    image: object
+    camera_info: object
+    detections: object
+    depth: object | None
+    frame: FrameInput
+
+    def all(self) -> list[tuple[str, object]]:
+        out = [("image", self.image), ("camera_info", self.camera_info)]
+        if self.depth is not None:
+            out.append(("depth", self.depth))
+        out.append(("detections", self.detections))
+        return out
+
+
+def frame_messages(
+    frame: FrameInput,
+    sec: int,
+    nanosec: int = 0,
+    frame_id: str = "camera_color_optical_frame",
+    class_ids: Mapping[int, str] | None = None,
+    depth: bool = True,
+) -> FrameMessages:
+    """The messages of a frame with header stamp (sec, nanosec); depth as 16UC1 mm."""
+    from std_msgs.msg import Header
+
+    from surfemb_ros import conversions as conv
+
+    h = Header(frame_id=frame_id)
+    h.stamp.sec, h.stamp.nanosec = int(sec), int(nanosec)
+    img = conv.numpy_to_image(frame.rgb, "rgb8", h)
+    info = conv.K_to_camera_info(frame.K, frame.width, frame.height, h)
+    dets = conv.detections2d_to_msg(frame.detections, h, class_ids)
+    dmsg = None
+    if depth and frame.depth_mm is not None:
+        d = np.clip(np.round(np.nan_to_num(frame.depth_mm)), 0, 65535).astype(np.uint16)
+        dmsg = conv.numpy_to_image(d, "16UC1", h)
+    return FrameMessages(img, info, dets, dmsg, frame)
+
+
+def render_frame(objects, truth: Mapping[int, Pose], K: np.ndarray, width: int, height: int,
+                 sec: int, nanosec: int = 0, **kwargs) -> FrameMessages:
+    """Render (core renderer) and wrap one frame of ``objects`` at the ``truth`` poses."""
+    frame, _ = synthetic_frame(objects, truth, K, width, height)
+    return frame_messages(frame, sec, nanosec, **kwargs)
+
+
+class NodeGraph:
+    """The node under test, a driver node and an executor thread (see the module docstring).
+
+    Args:
+        pipeline_factory: passed to ``SurfEmbNode``.
+        parameters: parameter overrides of the node (name -> value).
+        node_name: the node's name.
+        input_reliable: publish the inputs with reliable QoS (else best effort).
+
+    Attributes:
+        node: the ``SurfEmbNode``.
+        received: output name -> list of (receipt ``time.perf_counter()``, message);
+            names: detections, poses, markers, overlay, tf, diagnostics, rosout, pose/<name>.
+    """
+
+    def __init__(self, pipeline_factory: Callable, parameters: Mapping | None = None,
+                 node_name: str = "surfemb_node", input_reliable: bool = True,
+                 pose_topics: tuple[str, ...] = ()):
+        check_environment()
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.parameter import Parameter
+
+        from surfemb_ros.node import SurfEmbNode
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=int(os.environ.get("ROS_DOMAIN_ID", "0")))
+        overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
+        self.node = SurfEmbNode(node_name, pipeline_factory=pipeline_factory,
+                                context=self.context, parameter_overrides=overrides)
+        self.driver = rclpy.create_node(f"{node_name}_test_driver", context=self.context)
+        self.received: dict[str, list] = defaultdict(list)
+        self._lock = threading.Lock()
+        self._make_io(node_name, input_reliable, pose_topics)
+        self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.driver)
+        self._stop = False
+        from surfemb_ros.node import spin_guarded
+
+        self._thread = threading.Thread(
+            target=spin_guarded, args=(self.executor, self.node, lambda: self._stop),
+            name="node_graph_spin", daemon=True)
+        self._thread.start()
+
+    def _make_io(self, name: str, reliable: bool, pose_topics) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray, PoseStamped
+        from rcl_interfaces.msg import Log
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image
+        from vision_msgs.msg import Detection2DArray, Detection3DArray
+        from visualization_msgs.msg import MarkerArray
+
+        rel = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
+        qin = QoSProfile(depth=10, reliability=rel)
+        d = self.driver
+        self.pubs = {
+            "image": d.create_publisher(Image, "image", qin),
+            "camera_info": d.create_publisher(CameraInfo, "camera_info", qin),
+            "detections": d.create_publisher(Detection2DArray, "detections", qin),
+            "depth": d.create_publisher(Image, "depth", qin),
+        }
+        qout = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        outs = [("detections", Detection3DArray, f"/{name}/detections"),
+                ("poses", PoseArray, f"/{name}/poses"),
+                ("markers", MarkerArray, f"/{name}/markers"),
+                ("diagnostics", DiagnosticArray, "/diagnostics"),
+                ("rosout", Log, "/rosout")]
+        outs += [(f"pose/{p}", PoseStamped, f"/{name}/pose/{p}") for p in pose_topics]
+        try:
+            from tf2_msgs.msg import TFMessage
+
+            outs.append(("tf", TFMessage, "/tf"))
+        except ImportError:  # pragma: no cover
+            pass
+        self.subs = []
+        for key, typ, topic in outs:
+            q = qout
+            if key == "rosout":
+                from rclpy.qos import DurabilityPolicy
+
+                q = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.subs.append(d.create_subscription(typ, topic, self._keep(key), q))
+        self._overlay_sub = None
+        self._overlay_topic = f"/{name}/debug/overlay"
+
+    def _keep(self, key: str):
+        def cb(msg):
+            with self._lock:
+                self.received[key].append((time.perf_counter(), msg))
+        return cb
+
+    def subscribe_overlay(self) -> None:
+        """Subscribe to ``~/debug/overlay`` (the node draws it only while someone does)."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Image
+
+        self._overlay_sub = self.driver.create_subscription(
+            Image, self._overlay_topic, self._keep("overlay"),
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+
+    def unsubscribe_overlay(self) -> None:
+        if self._overlay_sub is not None:
+            self.driver.destroy_subscription(self._overlay_sub)
+            self._overlay_sub = None
+
+    # ------------------------------------------------------------------ driving
+    def wait_for(self, pred: Callable[[], bool], timeout: float = 30.0,
+                 poll: float = 0.01) -> bool:
+        """Wait until ``pred()`` is true; False after ``timeout`` seconds."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            time.sleep(poll)
+        return bool(pred())
+
+    def count(self, key: str) -> int:
+        with self._lock:
+            return len(self.received[key])
+
+    def messages(self, key: str) -> list:
+        with self._lock:
+            return [m for _, m in self.received[key]]
+
+    def wait_connected(self, timeout: float = 20.0) -> bool:
+        """Wait until the node subscribes to every input and the driver to its outputs."""
+        def ok():
+            return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                    and self.node._pubs.get("detections") is not None
+                    and self.node._pubs["detections"].get_subscription_count() > 0)
+        return self.wait_for(ok, timeout)
+
+    def publish(self, msgs: FrameMessages | list[tuple[str, object]]) -> float:
+        """Publish a frame's messages (detections last); returns ``time.perf_counter()``."""
+        items = msgs.all() if isinstance(msgs, FrameMessages) else msgs
+        t = time.perf_counter()
+        for topic, m in items:
+            self.pubs[topic].publish(m)
+        return t
+
+    def call(self, srv_type, name: str, request, timeout: float = 20.0):
+        """Call a service of the graph and wait for the answer (None on timeout)."""
+        cli = self.driver.create_client(srv_type, name)
+        try:
+            if not cli.wait_for_service(timeout_sec=timeout):
+                return None
+            fut = cli.call_async(request)
+            end = time.monotonic() + timeout
+            while not fut.done() and time.monotonic() < end:
+                time.sleep(0.01)
+            return fut.result() if fut.done() else None
+        finally:
+            self.driver.destroy_client(cli)
+
+    def change_state(self, transition_id: int | None = None, label: str = "",
+                     timeout: float = 120.0):
+        """``~/change_state`` through the lifecycle service; returns the response."""
+        from lifecycle_msgs.srv import ChangeState
+
+        req = ChangeState.Request()
+        if transition_id is not None:
+            req.transition.id = int(transition_id)
+        req.transition.label = label
+        return self.call(ChangeState, f"/{self.node.get_name()}/change_state", req, timeout)
+
+    def get_state(self) -> str | None:
+        from lifecycle_msgs.srv import GetState
+
+        r = self.call(GetState, f"/{self.node.get_name()}/get_state", GetState.Request())
+        return None if r is None else r.current_state.label
+
+    def set_parameters(self, values: Mapping) -> list:
+        """``~/set_parameters`` through the service; returns the per-parameter results."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        req = SetParameters.Request(
+            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        r = self.call(SetParameters, f"/{self.node.get_name()}/set_parameters", req)
+        return None if r is None else list(r.results)
+
+    def rosout_texts(self) -> list[str]:
+        return [m.msg for m in self.messages("rosout")]
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop = True
+        self._thread.join(timeout=10)
+        self.node._stop_worker()
+        self.executor.shutdown(timeout_sec=5)
+        self.node.destroy_node()
+        self.driver.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self) -> NodeGraph:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
