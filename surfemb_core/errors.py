@@ -30,6 +30,14 @@ class MissingFileError(SurfEmbError, FileNotFoundError):
         super().__init__(f"{what} not found: {self.path}")
 
 
+class NotAFileError(SurfEmbError, IsADirectoryError):
+    """A path the caller named as a file is a folder."""
+
+    def __init__(self, path: str | Path, what: str = "file"):
+        self.path = Path(path)
+        super().__init__(f"{self.path} is a folder, not a {what}")
+
+
 class MalformedFileError(SurfEmbError, ValueError):
     """A file exists but its content cannot be used (bad JSON, missing field, bad value).
 

@@ -1,4 +1,5 @@
-"""Durable file writes: the one place where the project puts bytes on disk.
+"""Durable file writes: the one place where the project puts bytes on disk (and the check
+that a path to read is a file, :func:`require_file`).
 
 Every file the project writes goes through :func:`atomic_open` (or a helper built on it): the
 content goes to a temporary file in the target's folder, which is flushed and ``fsync``-ed,
@@ -34,7 +35,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from surfemb_core.errors import ShapeError
+from surfemb_core.errors import MissingFileError, NotAFileError, ShapeError
 
 __all__ = [
     "append_durable",
@@ -44,11 +45,27 @@ __all__ = [
     "dumps_json",
     "fsync_dir",
     "json_safe",
+    "require_file",
     "save_png",
     "write_json",
 ]
 
 PathLike = str | os.PathLike
+
+
+def require_file(path: PathLike, what: str = "file") -> Path:
+    """``path`` as a ``Path`` when it is an existing file.
+
+    Raises:
+        MissingFileError: nothing at ``path`` ("<what> not found: <path>").
+        NotAFileError: ``path`` is a folder ("<path> is a folder, not a <what>").
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise NotAFileError(path, what)
+    if not path.is_file():
+        raise MissingFileError(path, what)
+    return path
 
 
 def fsync_dir(folder: PathLike) -> None:
@@ -139,7 +156,9 @@ def append_durable(path: PathLike, text: str) -> None:
     new = not path.exists()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        os.write(fd, text.encode("utf-8"))
+        view = memoryview(text.encode("utf-8"))
+        while view:
+            view = view[os.write(fd, view):]
         os.fsync(fd)
     finally:
         os.close(fd)

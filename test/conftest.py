@@ -44,15 +44,41 @@ def ros_context():
             rclpy.shutdown(context=context)
 
 
-@pytest.fixture
-def one_torch_thread():
-    """Run a test with one torch thread (tiny models are fastest so), restoring the count after.
-
-    Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``.
-    """
+def _one_thread():
     import torch
 
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run a test with one torch thread (tiny models are fastest so), restoring the count after.
+
+    Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``.
+    """
+    yield from _one_thread()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread_module():
+    """``one_torch_thread`` for a whole module, so module-scoped fixtures run with it too.
+
+    Use with ``@pytest.fixture(autouse=True, scope="module")`` or ``usefixtures``.
+    """
+    yield from _one_thread()
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _surfemb_cache(tmp_path_factory):
+    """Point ``SURFEMB_CACHE`` (surface samples, keys) at a temporary folder for the session,
+    so tests never write into the user's ``~/.cache/surfemb``; subprocesses inherit it."""
+    before = os.environ.get("SURFEMB_CACHE")
+    os.environ["SURFEMB_CACHE"] = str(tmp_path_factory.mktemp("surfemb_cache"))
+    yield
+    if before is None:
+        os.environ.pop("SURFEMB_CACHE", None)
+    else:
+        os.environ["SURFEMB_CACHE"] = before

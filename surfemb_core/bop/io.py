@@ -6,7 +6,8 @@ nowhere else. Units are BOP's: millimetres and pixels.
 
 JSON files are written the BOP way (a dict with string integer keys in increasing order, one
 entry per line, or a list with one element per line) and atomically (temporary file in the same
-folder, then ``os.replace``), so that a reader never sees half a file. Floats are written with
+folder, fsync, ``os.replace``, fsync of the folder: ``surfemb_core.io``), so that a reader
+never sees half a file. Floats are written with
 Python's shortest round-trip representation, so write/read round trips are exact.
 
 Every reader raises ``MissingFileError`` (naming the path) for a missing file and
@@ -18,7 +19,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,10 +31,14 @@ from surfemb_core.errors import (
     DepthRangeError,
     IntrinsicsError,
     MalformedFileError,
-    MissingFileError,
     ShapeError,
 )
 from surfemb_core.geometry.pose import Pose, check_K
+from surfemb_core.io import (  # noqa: F401 (atomic writers re-exported)
+    atomic_write_bytes,
+    atomic_write_text,
+    require_file,
+)
 
 __all__ = [
     "DEPTH_SCALES",
@@ -287,32 +291,6 @@ def mask_path(scene_path: PathLike, im_id: int, gt_idx: int, visib: bool = True)
 # ---------------------------------------------------------------------------------------------
 
 
-def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and ``os.replace``.
-
-    Creates the parent folder when missing. Returns the path.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
-
-
-def atomic_write_text(path: PathLike, text: str) -> Path:
-    """``atomic_write_bytes`` of UTF-8 text."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
 def _sort_key(k: Any) -> tuple[int, Any]:
     if isinstance(k, (int, np.integer)):
         return (0, int(k))
@@ -345,12 +323,10 @@ def load_json(path: PathLike) -> Any:
     """Load a JSON file.
 
     Raises:
-        MissingFileError: the file does not exist.
+        MissingFileError: the file does not exist. NotAFileError: ``path`` is a folder.
         MalformedFileError: the content is not valid JSON (names line and column).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(path)
+    path = require_file(path, "JSON file")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
@@ -693,8 +669,7 @@ def write_models_info(path: PathLike, infos: Mapping[int, ModelInfo]) -> Path:
 
 
 def _imread(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise MissingFileError(path, "image")
+    require_file(path, "image")
     buf = np.fromfile(path, dtype=np.uint8)
     im = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
     if im is None:

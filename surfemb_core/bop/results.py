@@ -30,8 +30,9 @@ from surfemb_core.bop.io import (
     pose_to_bop,
     save_json,
 )
-from surfemb_core.errors import MalformedFileError, MissingFileError, ShapeError
+from surfemb_core.errors import MalformedFileError, ShapeError
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.io import require_file
 
 __all__ = [
     "RESULTS_HEADER",
@@ -231,12 +232,10 @@ def read_results_csv(path: PathLike) -> list[PoseResult]:
     """Read a BOP19 results CSV (the header line is optional, as in the BOP toolkit).
 
     Raises:
-        MissingFileError: no such file.
+        MissingFileError: no such file. NotAFileError: ``path`` is a folder.
         MalformedFileError: a row without 7 fields, R without 9 numbers, ... (names the line).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(path)
+    path = require_file(path, "results CSV file")
     out: list[PoseResult] = []
     with open(path, encoding="utf-8") as f:
         for line_no, raw in enumerate(f, start=1):

@@ -21,6 +21,9 @@ import logging
 import sys
 from pathlib import Path
 
+from surfemb_core.errors import ConfigError, MalformedFileError
+from surfemb_core.io import atomic_write_text, dumps_json, json_safe
+
 log = logging.getLogger(__name__)
 
 
@@ -96,7 +99,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _load_objects(args):
-    from surfemb_core.errors import ConfigError
     from surfemb_core.objects.model import load_bop_models, load_objects_yaml
 
     if args.objects_yaml:
@@ -121,6 +123,20 @@ def _run_config(args) -> dict:
     return {k: getattr(args, k) for k in keys}
 
 
+def check_run_dir(out: Path, resume: bool) -> None:
+    """Refuse, before anything is read or written, a run directory that cannot be used.
+
+    Raises:
+        ConfigError: ``out`` is a file, or it holds a run (``latest.json``) and ``resume`` is
+            False (without this check a new run would replace the old run's ``config.json``).
+    """
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a run directory")
+    if not resume and (out / "latest.json").exists():
+        raise ConfigError(f"{out} already holds a run: pass --resume to continue it, or choose "
+                          "another --out")
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -138,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    check_run_dir(out, args.resume)
     ctx = init_distributed(args.device)
     try:
         objects = _load_objects(args)
@@ -174,32 +192,32 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers, amp=not args.no_amp, seed=args.seed,
             keep_checkpoints=args.keep, export_dtype=args.export_dtype,
             max_time_s=args.max_time)
-        out = Path(args.out)
-        run_cfg = _run_config(args)
-        if ctx.is_main:
-            out.mkdir(parents=True, exist_ok=True)
-            cfg_path = out / "config.json"
-            if args.resume and cfg_path.is_file():
-                old = json.loads(cfg_path.read_text())
-                diff = {k: (old.get(k), v) for k, v in run_cfg.items()
-                        if k not in ("steps", "max_time") and old.get(k) != v}
-                if diff:
-                    log.warning("resuming with changed settings (old, new): %s", diff)
-            cfg_path.write_text(json.dumps(run_cfg, indent=2) + "\n")
+        run_cfg = json_safe(_run_config(args))
+        if ctx.is_main and args.resume and (out / "config.json").is_file():
+            try:
+                old = json.loads((out / "config.json").read_text())
+            except ValueError as err:
+                raise MalformedFileError(out / "config.json", f"not JSON ({err})") from None
+            diff = {k: (old.get(k), v) for k, v in run_cfg.items()
+                    if k not in ("steps", "max_time") and old.get(k) != v}
+            if diff:
+                log.warning("resuming with changed settings (old, new): %s", diff)
         spec = {"data": [str(d) for d in args.data], "split": args.split, "res": args.res,
                 "n_pos": args.n_pos, "n_neg": args.n_neg, "augment": not args.no_augment,
                 "val_scenes": args.val_scenes, "val_fraction": args.val_fraction}
         trainer = Trainer(model, objects, train_set, val_set, cfg, out, ctx,
                           resume=args.resume, progress=not args.no_progress,
-                          training_spec=spec)
+                          training_spec=spec, run_config=run_cfg)
         result = trainer.run()
         if args.write_weights_hash:
-            (out / f"weights_hash.rank{ctx.rank}.txt").write_text(result.weights_sha256 + "\n")
+            atomic_write_text(out / f"weights_hash.rank{ctx.rank}.txt",
+                              result.weights_sha256 + "\n")
         if ctx.is_main:
-            print(json.dumps({"step": result.step, "train_loss": result.train_loss,
+            # strict JSON: a loss that was never measured (no validation set) prints null
+            print(dumps_json({"step": result.step, "train_loss": result.train_loss,
                               "val_loss": result.val_loss, "elapsed_s": round(
                                   result.elapsed_s, 1), "checkpoint": str(result.checkpoint),
-                              "model": str(out / "model.pt")}))
+                              "model": str(out / "model.pt")}, indent=None))
         return 0
     finally:
         shutdown_distributed(ctx)

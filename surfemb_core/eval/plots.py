@@ -9,12 +9,12 @@ it is the caller's business (``save_png``).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from surfemb_core.eval.recall import RecallCurve
+from surfemb_core.io import save_png  # noqa: F401  (re-exported: the one PNG writer)
 
 _TITLES = {"vsd": "VSD (mean over tau)", "mssd": "MSSD", "mspd": "MSPD", "add_s": "ADD(-S)"}
 _XLABELS = {"vsd": "VSD threshold", "mssd": "threshold / diameter",
@@ -96,14 +96,3 @@ def plot_recall_curves(curves: Mapping[str, RecallCurve], panel_w: int = 420,
     if not panels:
         return np.full((panel_h, panel_w, 3), 255, np.uint8)
     return np.concatenate(panels, axis=1)
-
-
-def save_png(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an RGB uint8 image as PNG (creates the folder)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
-        from surfemb_core.errors import SurfEmbError
-
-        raise SurfEmbError(f"could not write {path}")
-    return path

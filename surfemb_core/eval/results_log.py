@@ -22,21 +22,9 @@ from pathlib import Path
 
 from surfemb_core.bop.results import RESULTS_HEADER, PoseResult, format_results_csv
 from surfemb_core.errors import MalformedFileError
+from surfemb_core.io import append_durable, atomic_write_text
 
 log = logging.getLogger(__name__)
-
-
-def _fsync_append(path: Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        data = text.encode("utf-8")
-        view = memoryview(data)
-        while view:
-            n = os.write(fd, view)
-            view = view[n:]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _parse_key(line: str) -> tuple[int, int] | None:
@@ -72,7 +60,7 @@ class ResultsLog:
         if self.path.exists():
             self._recover()
         else:
-            _fsync_append(self.path, RESULTS_HEADER + "\n")
+            append_durable(self.path, RESULTS_HEADER + "\n")
             if self.done_path.exists():
                 self.done_path.unlink()
 
@@ -114,14 +102,10 @@ class ResultsLog:
             log.warning("%s: dropping the rows of unfinished image(s) %s; they are redone",
                         self.path, sorted(dropped))
         if partial or dropped or not lines or lines[0].replace(" ", "") != RESULTS_HEADER:
-            tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-            tmp.write_text("\n".join([RESULTS_HEADER, *kept]) + "\n", encoding="utf-8")
-            with open(tmp, "rb") as f:
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+            atomic_write_text(self.path, "\n".join([RESULTS_HEADER, *kept]) + "\n")
         if not has_done_file:
             # adopt a CSV written elsewhere: every image in it counts as done
-            _fsync_append(self.done_path, "".join(f"{s} {i}\n" for s, i in sorted(done)))
+            append_durable(self.done_path, "".join(f"{s} {i}\n" for s, i in sorted(done)))
         self.done = done
 
     def is_done(self, scene_id: int, im_id: int) -> bool:
@@ -140,6 +124,6 @@ class ResultsLog:
                                          f"given for image {key}")
         if rows:
             body = format_results_csv(rows, self.path).split("\n", 1)[1]
-            _fsync_append(self.path, body)
-        _fsync_append(self.done_path, f"{key[0]} {key[1]}\n")
+            append_durable(self.path, body)
+        append_durable(self.done_path, f"{key[0]} {key[1]}\n")
         self.done.add(key)

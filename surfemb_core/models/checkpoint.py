@@ -27,7 +27,6 @@ import datetime as _dt
 import hashlib
 import json
 import logging
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ import numpy as np
 import torch
 
 from surfemb_core.errors import CheckpointError, ConfigError, MissingFileError
+from surfemb_core.io import atomic_open, json_safe
 from surfemb_core.models.surfemb import ModelArch, SurfEmbModel
 
 log = logging.getLogger(__name__)
@@ -137,21 +137,6 @@ def _check_plain(x: Any, where: str) -> None:
                       "bool/None/list/dict are allowed")
 
 
-def _plainify(x: Any) -> Any:
-    """numpy scalars/arrays, tuples and Paths -> plain JSON-like values."""
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (list, tuple)):
-        return [_plainify(v) for v in x]
-    if isinstance(x, dict):
-        return {str(k): _plainify(v) for k, v in x.items()}
-    return x
-
-
 def build_spec(model: SurfEmbModel, objects: Iterable[Any] | Mapping[int, Any] | None = None,
                training: Mapping[str, Any] | None = None, step: int = 0,
                source: str = "trained", names: Mapping[int, str] | None = None) -> dict:
@@ -190,7 +175,7 @@ def build_spec(model: SurfEmbModel, objects: Iterable[Any] | Mapping[int, Any] |
         "objects": [e.to_dict() for e in entries],
         "emb_dim": model.emb_dim,
         "architecture": model.arch.to_dict(),
-        "training": _plainify(dict(training or {})),
+        "training": json_safe(dict(training or {})),
         "step": int(step),
         "source": str(source),
         "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -208,20 +193,11 @@ def _sha256_file(path: Path) -> str:
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` to a temporary file in the same folder, fsync, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    """``torch.save`` through ``surfemb_core.io.atomic_open`` (temporary file, fsync, replace,
+    fsync of the folder; the temporary file is removed on failure). Returns the path."""
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
+    return Path(path)
 
 
 def save_checkpoint(path: str | Path, model: SurfEmbModel, spec: dict | None = None,
@@ -263,26 +239,48 @@ def save_checkpoint(path: str | Path, model: SurfEmbModel, spec: dict | None = N
 
 
 def safe_torch_load(path: str | Path, what: str = "checkpoint") -> Any:
-    """``torch.load(weights_only=True)`` with errors turned into CheckpointError.
+    """``torch.load(weights_only=True)`` with each kind of failure reported as what it is.
+
+    Args:
+        path: the file.
+        what: what the file should be, for messages ("checkpoint", "authors' checkpoint").
+
+    Returns:
+        The unpickled payload (tensors and plain containers only), tensors on the CPU.
 
     Raises:
         MissingFileError: no such file.
-        CheckpointError: the file is not a torch file, or carries anything but tensors and
-            plain data (pickled code is refused, never run).
+        CheckpointError: ``path`` is a folder; the file cannot be read (the OSError is the
+            ``__cause__``); it carries pickled objects other than tensors and plain data
+            ("refusing": pickled code is never run); or it is not a torch file / is truncated.
+            The original exception is always chained as ``__cause__``.
     """
+    import pickle
+
     path = Path(path)
-    if not path.is_file():
+    if path.is_dir():
+        raise CheckpointError(f"{path} is a folder, not a {what} file")
+    if not path.exists():
         raise MissingFileError(path, what)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except OSError as err:
+        raise CheckpointError(f"{path}: cannot read the {what}: "
+                              f"{err.strerror or type(err).__name__}") from err
     except Exception as err:  # noqa: BLE001 - UnpicklingError, RuntimeError, EOFError, ...
         lines = [ln.strip() for ln in str(err).strip().splitlines() if ln.strip()]
-        detail = [ln for ln in lines if "Unsupported global" in ln or "GLOBAL" in ln
-                  or "Can only" in ln or "Unsupported operand" in ln]
+        refused = [ln for ln in lines if "GLOBAL" in ln or "Unsupported global" in ln
+                   or "Can only" in ln]
+        if isinstance(err, pickle.UnpicklingError) and refused:
+            raise CheckpointError(
+                f"{path}: refusing to load the {what}: it carries pickled objects other than "
+                f"tensors and plain data, and pickled code is never run ({refused[0][:300]})"
+            ) from err
+        detail = [ln for ln in lines if "Unsupported operand" in ln or "zip" in ln
+                  or "invalid load key" in ln]
         head = (detail or lines or [type(err).__name__])[0][:300]
-        raise CheckpointError(
-            f"{path}: refusing to load {what}: it is not a torch file holding only tensors and "
-            f"plain data; pickled code is never run ({type(err).__name__}: {head})") from None
+        raise CheckpointError(f"{path}: not a readable torch file (damaged, truncated or another "
+                              f"format; {type(err).__name__}: {head})") from err
 
 
 def read_spec(path: str | Path) -> dict:

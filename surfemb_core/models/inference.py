@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
+import weakref
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from surfemb_core.errors import ShapeError
+from surfemb_core.io import atomic_open
 from surfemb_core.models.surfemb import SurfEmbModel
 
 log = logging.getLogger(__name__)
@@ -193,27 +195,58 @@ def compute_keys(model: SurfEmbModel, obj_idx: int, samples_norm, chunk: int = 6
 class ObjectKeyCache:
     """Keys of objects' fixed surface samples, cached per (object, checkpoint, samples).
 
+    The in-memory cache holds at most ``max_entries`` key sets and evicts the least recently
+    used. The sha256 of a key model's weights is computed once and reused while the model's
+    tensors are unchanged (same tensors, same in-place version counters: an optimizer step or
+    ``load_state_dict`` bumps them and triggers a new hash), so a hit costs no weight hashing.
+
     Args:
         cache_dir: optional folder for ``.npy`` key files (written atomically); memory only when
             None.
+        max_entries: in-memory key sets kept (each (M, E) float32: about 3.6 MB for 75,000
+            samples and E = 12), >= 1.
 
     Example:
         >>> cache = ObjectKeyCache()
         >>> keys = cache.get(model, obj_id=1, samples_norm=pts)   # doctest: +SKIP
     """
 
-    def __init__(self, cache_dir: str | Path | None = None):
+    def __init__(self, cache_dir: str | Path | None = None, max_entries: int = 16):
+        if int(max_entries) < 1:
+            raise ShapeError(f"max_entries must be >= 1, got {max_entries}")
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
-        self._mem: dict[tuple[int, str, str], torch.Tensor] = {}
+        self.max_entries = int(max_entries)
+        self._mem: OrderedDict[tuple[int, str, str], torch.Tensor] = OrderedDict()
+        # id(key module) -> (weak reference, tensor fingerprint, sha256)
+        self._hashes: dict[int, tuple[weakref.ref, tuple, str]] = {}
         self.hits = 0
         self.misses = 0
+        self.hash_computations = 0
+
+    def __len__(self) -> int:
+        return len(self._mem)
+
+    def weights_hash(self, model: SurfEmbModel, obj_idx: int) -> str:
+        """:func:`key_model_hash`, memoised while the key model's tensors are unchanged."""
+        module = model.key_models[int(obj_idx)]
+        tensors = list(module.state_dict(keep_vars=True).items())
+        fingerprint = tuple((name, t.data_ptr(), t._version, tuple(t.shape), t.dtype, t.device)
+                            for name, t in tensors)
+        memo = self._hashes.get(id(module))
+        if memo is not None and memo[0]() is module and memo[1] == fingerprint:
+            return memo[2]
+        digest = key_model_hash(model, obj_idx)
+        self.hash_computations += 1
+        self._hashes = {k: v for k, v in self._hashes.items() if v[0]() is not None}
+        self._hashes[id(module)] = (weakref.ref(module), fingerprint, digest)
+        return digest
 
     def cache_key(self, model: SurfEmbModel, obj_id: int, samples_norm) -> tuple[int, str, str]:
         """(object id, checkpoint hash, samples hash) for the memory/disk caches."""
         idx = model.obj_index(obj_id)
         pts = samples_norm.detach().cpu().numpy() if isinstance(
             samples_norm, torch.Tensor) else np.asarray(samples_norm)
-        return int(obj_id), key_model_hash(model, idx), _array_hash(pts)
+        return int(obj_id), self.weights_hash(model, idx), _array_hash(pts)
 
     def get(self, model: SurfEmbModel, obj_id: int, samples_norm,
             device: torch.device | str | None = None) -> torch.Tensor:
@@ -222,6 +255,7 @@ class ObjectKeyCache:
         key = self.cache_key(model, obj_id, samples_norm)
         if key in self._mem:
             self.hits += 1
+            self._mem.move_to_end(key)
             return self._mem[key].to(dev)
         path = self._path(key)
         keys = None
@@ -240,11 +274,14 @@ class ObjectKeyCache:
         else:
             self.hits += 1
         self._mem[key] = keys.to(dev)
+        while len(self._mem) > self.max_entries:
+            self._mem.popitem(last=False)  # least recently used
         return self._mem[key]
 
     def clear(self) -> None:
-        """Forget the in-memory keys (disk files stay)."""
+        """Forget the in-memory keys and weight hashes (disk files stay)."""
         self._mem.clear()
+        self._hashes.clear()
 
     def _path(self, key: tuple[int, str, str]) -> Path | None:
         if self.cache_dir is None:
@@ -254,11 +291,8 @@ class ObjectKeyCache:
 
     @staticmethod
     def _write(path: Path, arr: np.ndarray) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
+        with atomic_open(path, "wb") as f:
             np.save(f, arr.astype(np.float32), allow_pickle=False)
-        os.replace(tmp, path)
 
 
 _DEFAULT_CACHE: ObjectKeyCache | None = None
@@ -266,9 +300,17 @@ _DEFAULT_CACHE: ObjectKeyCache | None = None
 
 def object_keys(model: SurfEmbModel, obj_id: int, samples_norm,
                 cache: ObjectKeyCache | None = None) -> torch.Tensor:
-    """(M, E) keys of an object's surface samples, cached per object and checkpoint.
+    """(M, E) float32 keys of an object's surface samples, cached per object and checkpoint.
 
-    Uses ``cache`` or a process-wide in-memory cache created on first use.
+    Args:
+        model: the model.
+        obj_id: object id (not index).
+        samples_norm: (M, 3) normalised surface coordinates (numpy or tensor).
+        cache: the cache to use; default a process-wide in-memory ``ObjectKeyCache`` created
+            on first use (bounded: least recently used key sets are evicted).
+
+    Returns:
+        (M, E) float32 tensor on the model's device.
     """
     global _DEFAULT_CACHE
     if cache is None:

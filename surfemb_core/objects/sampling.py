@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from surfemb_core.errors import ConfigError
+from surfemb_core.io import atomic_open
 from surfemb_core.objects.model import ObjectModel
 
 log = logging.getLogger(__name__)
@@ -124,15 +124,8 @@ def _load_cached(path: Path) -> SurfaceSamples | None:
 
 
 def _save_atomic(path: Path, samples: SurfaceSamples) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, points=samples.points, normals=samples.normals)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as fh:
+        np.savez(fh, points=samples.points, normals=samples.normals)
 
 
 def even_surface_samples(

@@ -9,7 +9,8 @@ A run directory holds::
     latest.json            {"step", "checkpoint"}: the newest complete checkpoint
     model.pt               the newest weights alone (spec, no optimizer): the file to deploy
 
-Every file is written by rank 0 only, atomically (temporary file, fsync, ``os.replace``), and
+Every file is written by rank 0 only, atomically (``surfemb_core.io``: temporary file, fsync,
+``os.replace``, fsync of the folder; ``log.csv`` is rewritten whole at each log row), and
 ``latest.json`` is replaced only after its checkpoint is complete, so an interruption at any
 moment leaves the previous checkpoint usable and a resumed run loses at most ``ckpt_every``
 steps. Randomness is a pure function of (seed, step, rank) for the key noise and of (seed, epoch,
@@ -41,6 +42,7 @@ from torch.utils.data import DataLoader, Subset
 
 from surfemb_core.data.training import EpochSampler, TrainingBatch, collate_samples
 from surfemb_core.errors import CheckpointError, ConfigError
+from surfemb_core.io import atomic_open, atomic_write_text, write_json
 from surfemb_core.train.distributed import DistContext, all_reduce_mean, barrier, broadcast_object
 from surfemb_core.train.loss import LossTerms, add_key_noise, surfemb_loss
 from surfemb_core.train.schedule import set_learning_rates
@@ -191,15 +193,6 @@ def state_dict_sha256(model: nn.Module) -> str:
     return h.hexdigest()
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _worker_init(_worker_id: int) -> None:
     import cv2
 
@@ -225,12 +218,14 @@ class Trainer:
         resume: continue from ``run_dir/latest.json`` when it exists.
         progress: show a tqdm bar (rank 0 only).
         training_spec: plain settings stored in the checkpoint spec's ``training`` field.
+        run_config: the settings written to ``run_dir/config.json`` (strict JSON, atomically)
+            once the resume checks have passed; None writes no config.json.
     """
 
     def __init__(self, model: nn.Module, objects: Mapping, train_set, val_set,
                  config: TrainConfig, run_dir: str | Path, ctx: DistContext | None = None,
                  resume: bool = False, progress: bool = False,
-                 training_spec: Mapping | None = None):
+                 training_spec: Mapping | None = None, run_config: Mapping | None = None):
         self.ctx = ctx or DistContext()
         if config.batch_size % self.ctx.world_size:
             raise ConfigError(f"batch size {config.batch_size} is not divisible by the "
@@ -244,6 +239,7 @@ class Trainer:
         self.resume = resume
         self.progress = progress
         self.training_spec = dict(training_spec or {})
+        self.run_config = dict(run_config) if run_config is not None else None
         self.local_batch = config.batch_size // self.ctx.world_size
         self.amp = bool(config.amp and self.ctx.device.type == "cuda")
         self.base_lrs = [config.lr_query, config.lr_key]
@@ -299,7 +295,7 @@ class Trainer:
         save_checkpoint(path, self.model, spec=spec, extra={"trainer": self._trainer_state()})
         dtype = torch.float16 if self.config.export_dtype == "float16" else None
         save_checkpoint(self.run_dir / "model.pt", self.model, spec=spec, dtype=dtype)
-        _atomic_write_text(self.run_dir / "latest.json", json.dumps(
+        atomic_write_text(self.run_dir / "latest.json", json.dumps(
             {"step": self.step, "checkpoint": str(path.relative_to(self.run_dir))}) + "\n")
         old = sorted(self.ckpt_dir.glob("step_*.pt"))[:-self.config.keep_checkpoints]
         for p in old:
@@ -357,18 +353,16 @@ class Trainer:
             return
         with open(self.log_path, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["step"]) <= self.step]
-        self._write_log_rows(rows, mode="w")
         self.history = [dict(r) for r in rows]
+        self._write_log(self.history)
 
-    def _write_log_rows(self, rows: Sequence[Mapping], mode: str = "a") -> None:
-        new = mode == "w" or not self.log_path.is_file()
-        with open(self.log_path, mode, newline="") as f:
+    def _write_log(self, rows: Sequence[Mapping]) -> None:
+        """Replace ``log.csv`` with ``rows`` (header first), atomically (``surfemb_core.io``)."""
+        with atomic_open(self.log_path, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-            if new:
-                w.writeheader()
+            w.writeheader()
             for r in rows:
                 w.writerow({k: r.get(k, "") for k in LOG_FIELDS})
-            f.flush()
 
     # --------------------------------------------------------------------------- data
 
@@ -438,17 +432,20 @@ class Trainer:
     def run(self) -> TrainResult:
         """Train up to ``config.steps`` (or ``max_time_s``); returns the final state."""
         cfg, ctx = self.config, self.ctx
-        if ctx.is_main:
-            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-        barrier(ctx)
+        # Checks first, writes after: a refused run leaves the run directory as it was.
         if self.resume:
             self._load_latest()
-            if ctx.is_main:
-                self._truncate_log()
         elif broadcast_object(ctx, (self.run_dir / "latest.json").exists()
                               if ctx.is_main else None):
             raise ConfigError(f"{self.run_dir} already holds a run: pass --resume to continue "
                               "it, or choose another --out")
+        if ctx.is_main:
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            if self.run_config is not None:
+                write_json(self.run_dir / "config.json", self.run_config)
+            if self.resume:
+                self._truncate_log()
+        barrier(ctx)
         self.model.train()
         forward = _LossForward(self.model)
         if ctx.distributed:
@@ -513,8 +510,8 @@ class Trainer:
                                    val_loss_emb=f"{last_val[1]:.5f}",
                                    val_loss_mask=f"{last_val[2]:.5f}")
                     if ctx.is_main:
-                        self._write_log_rows([row])
                         self.history.append(row)
+                        self._write_log(self.history)
                     if bar is not None:
                         bar.set_postfix(loss=f"{train_loss:.3f}", val=f"{val_loss:.3f}",
                                         steps_s=f"{sps:.3f}")

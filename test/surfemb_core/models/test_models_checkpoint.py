@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from surfemb_core.errors import CheckpointError, MissingFileError
+from surfemb_core.errors import CheckpointError, ConfigError, MissingFileError
 from surfemb_core.models import SurfEmbModel
 from surfemb_core.models.checkpoint import (
     build_spec,
@@ -100,8 +100,32 @@ def test_not_a_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match="import-checkpoint"):
         load_checkpoint(tmp_path / "authors.ckpt")
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
-    with pytest.raises(CheckpointError, match="refusing"):
+    with pytest.raises(CheckpointError, match="not a readable torch file") as info:
         load_checkpoint(tmp_path / "junk.pt")
+    assert "refusing" not in str(info.value) and info.value.__cause__ is not None
+
+
+def test_load_failures_say_what_happened_and_keep_the_cause(tmp_path, monkeypatch):
+    path = save_checkpoint(tmp_path / "m.pt", _model())
+    # truncated file: a damaged torch file, not "pickled code"
+    (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:300])
+    with pytest.raises(CheckpointError, match="not a readable torch file") as info:
+        load_checkpoint(tmp_path / "cut.pt")
+    assert isinstance(info.value.__cause__, RuntimeError)
+    # a folder is not "not found"
+    (tmp_path / "dir.pt").mkdir()
+    with pytest.raises(CheckpointError, match="is a folder"):
+        load_checkpoint(tmp_path / "dir.pt")
+    # an I/O error is reported as one, with the OSError as the cause
+    import errno
+
+    def failing_load(*a, **k):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(torch, "load", failing_load)
+    with pytest.raises(CheckpointError, match="cannot read the checkpoint: Input/output") as info:
+        load_checkpoint(path)
+    assert isinstance(info.value.__cause__, OSError) and "refusing" not in str(info.value)
 
 
 class _Evil:
@@ -134,7 +158,7 @@ def test_malicious_pickle_is_refused_and_not_run(tmp_path):
 
 def test_build_spec_rejects_unknown_types():
     m = _model()
-    with pytest.raises(Exception, match="only str"):
+    with pytest.raises(ConfigError, match="only str"):
         build_spec(m, training={"f": object()})
     spec = build_spec(m)
     assert spec["objects"][0] == {"id": 1, "name": "obj_000001", "mesh_hash": None,

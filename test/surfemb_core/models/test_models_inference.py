@@ -109,3 +109,37 @@ def test_key_cache_memory_disk_and_invalidation(tmp_path):
     assert cache.misses == 2
     torch.testing.assert_close(k2, k1 + 1.0, rtol=0, atol=1e-5)
     torch.testing.assert_close(object_keys(m, 3, pts), m.keys(0, torch.from_numpy(pts)).detach())
+
+
+def test_key_cache_is_bounded_and_hashes_weights_once(monkeypatch):
+    from surfemb_core.models import inference as inf
+
+    m = SurfEmbModel([3, 7], emb_dim=4, width=0.25, mlp_hidden_features=32)
+    rng = np.random.default_rng(0)
+    sets = [rng.uniform(-1, 1, (50, 3)).astype(np.float32) for _ in range(3)]
+    calls = []
+    real = inf.key_model_hash
+    monkeypatch.setattr(inf, "key_model_hash", lambda *a: calls.append(a[1]) or real(*a))
+    cache = ObjectKeyCache(max_entries=2)
+    for _ in range(5):
+        cache.get(m, 7, sets[0])
+    assert calls == [1] and cache.hits == 4            # the weights are hashed once, not per call
+    cache.get(m, 7, sets[1])
+    cache.get(m, 7, sets[0])                           # sets[0] becomes the most recent
+    cache.get(m, 7, sets[2])                           # evicts sets[1], the least recent
+    assert len(cache) == 2
+    misses = cache.misses
+    cache.get(m, 7, sets[0])
+    assert cache.misses == misses                      # kept
+    cache.get(m, 7, sets[1])
+    assert cache.misses == misses + 1                  # evicted: computed again
+    with torch.no_grad():                              # an in-place update re-hashes
+        m.key_models[1].net[3].bias.add_(1.0)
+    cache.get(m, 7, sets[0])
+    assert calls == [1, 1]
+    m2 = SurfEmbModel([3, 7], emb_dim=4, width=0.25, mlp_hidden_features=32)
+    m2.load_state_dict(m.state_dict())                 # other weights loaded: re-hashed
+    cache.get(m2, 7, sets[0])
+    assert len(calls) == 3
+    with pytest.raises(ShapeError):
+        ObjectKeyCache(max_entries=0)

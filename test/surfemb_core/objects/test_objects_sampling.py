@@ -112,3 +112,12 @@ def test_uniform_samples(can):
     assert np.array_equal(s.points, again.points)
     with pytest.raises(ConfigError):
         even_surface_samples(can, 0)
+
+
+def test_the_suite_never_writes_the_home_cache(tmp_path_factory):
+    """test/conftest.py points SURFEMB_CACHE at the session's temporary folder."""
+    from surfemb_core.objects import default_cache_dir
+
+    base = tmp_path_factory.getbasetemp().resolve()
+    assert default_cache_dir().resolve().is_relative_to(base)
+    assert not default_cache_dir().resolve().is_relative_to(Path.home() / ".cache")

@@ -24,15 +24,7 @@ from surfemb_core.train.schedule import set_learning_rates, warmup_factor
 from surfemb_core.train.trainer import TrainConfig, Trainer, state_dict_sha256
 
 HERE = Path(__file__).resolve().parent
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # One torch thread: fastest on a loaded shared CPU; restored for the other tests.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
