@@ -410,14 +410,15 @@ class SurfEmbNode(LifecycleNode):
     def _frame_input(self, f: SyncedFrame) -> FrameInput | None:
         """Convert a synchronised set of messages; warn and return None when unusable."""
         pipe = self.pipeline
+        enc = str(f.image.encoding)
+        if enc not in conv.COLOR_ENCODINGS:
+            self._warn("image_encoding", f"image: encoding '{enc}' refused (the node takes "
+                                         f"{', '.join(conv.COLOR_ENCODINGS)}); frame skipped")
+            return None
         try:
             arr, enc = conv.image_to_numpy(f.image)
         except conv.MessageError as err:
             self._warn("image", f"image: {err}; frame skipped")
-            return None
-        if enc not in conv.COLOR_ENCODINGS:
-            self._warn("image_encoding", f"image: encoding '{enc}' refused (the node takes "
-                                         f"{', '.join(conv.COLOR_ENCODINGS)}); frame skipped")
             return None
         rgb = conv.color_to_rgb(arr, enc)
         H, W = rgb.shape[:2]

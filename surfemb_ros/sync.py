@@ -5,8 +5,10 @@ message_filters is not available as a wheel, so this is the node's own, small an
 * every input topic has a bounded queue (``queue_size`` messages, oldest dropped and counted);
 * a frame is emitted for an image when a camera info **and** a detections message with stamps
   within ``slop`` seconds of the image's exist (the closest of each is taken), plus the
-  closest depth image within ``slop`` when one is there (or, with ``require_depth``, only
-  when one is there);
+  closest depth image within ``slop``. Depth is optional: while a depth stream is present (a
+  depth message arrived less than ``depth_window`` seconds ago, wall clock) a frame waits for
+  its depth image, since the four topics arrive in any order; without a depth stream frames
+  go out without depth. ``require_depth`` always waits;
 * matching runs after every arrival; when several images can be matched the **newest** one
   wins, and every message at or before the matched stamp is consumed, so older images that
   were never matched are dropped (counted in ``dropped["image"]``);
@@ -20,6 +22,7 @@ nanoseconds.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -54,12 +57,15 @@ class ApproximateTimeSync:
         slop: largest stamp difference to the image, seconds (>= 0).
         queue_size: messages kept per topic (>= 1).
         require_depth: match only images that have a depth image within ``slop``.
+        depth_window: a depth stream counts as present for this many seconds (wall clock)
+            after its last message.
         dropped: topic -> messages dropped without being part of a frame.
     """
 
     slop: float = 0.05
     queue_size: int = 10
     require_depth: bool = False
+    depth_window: float = 1.0
     dropped: dict[str, int] = field(default_factory=lambda: {t: 0 for t in TOPICS})
 
     def __post_init__(self) -> None:
@@ -69,6 +75,7 @@ class ApproximateTimeSync:
             raise ConfigError(f"sync queue_size must be >= 1, got {self.queue_size!r}")
         self._q: dict[str, deque] = {t: deque() for t in TOPICS}
         self._last: dict[str, int] = {}
+        self._depth_wall = -1e18
         self.resets = 0
 
     @property
@@ -95,6 +102,8 @@ class ApproximateTimeSync:
                 self.dropped[k] += len(q)
             self.clear()
         self._last[topic] = t
+        if topic == "depth":
+            self._depth_wall = time.monotonic()
         q = self._q[topic]
         q.append((t, msg))
         while len(q) > self.queue_size:
@@ -111,13 +120,15 @@ class ApproximateTimeSync:
         return None if best is None else best[1]
 
     def _match(self) -> SyncedFrame | None:
+        need_depth = self.require_depth or (
+            time.monotonic() - self._depth_wall < self.depth_window)
         for t, img in reversed(self._q["image"]):  # newest image first
             info = self._closest("camera_info", t)
             dets = self._closest("detections", t)
             if info is None or dets is None:
                 continue
             depth = self._closest("depth", t)
-            if depth is None and self.require_depth:
+            if depth is None and need_depth:
                 continue
             self._consume(t, {"camera_info": info[0], "detections": dets[0],
                               "depth": depth[0] if depth else None})

@@ -85,6 +85,47 @@ def render_frame(objects, truth: Mapping[int, Pose], K: np.ndarray, width: int, 
     return frame_messages(frame, sec, nanosec, **kwargs)
 
 
+class OracleFactory:
+    """A ``pipeline_factory`` for the node: oracle pipelines sharing one oracle and surfaces.
+
+    The oracle query model and the surfaces are built once (first call); every call returns a
+    new ``FramePipeline`` with the settings of the ``PipelineParams`` it gets (as the node's
+    configure does), so several nodes / reconfigures cost nothing extra.
+
+    Args:
+        truth: obj_id -> true pose(s), or a callable frame -> that mapping (see
+            ``OracleQueryModel``); changeable later through ``set_truth``.
+        n_surface_samples, n_render_points, **oracle_kwargs: see ``oracle_pipeline``.
+    """
+
+    def __init__(self, truth=None, n_surface_samples: int = 1500,
+                 n_render_points: int = 15000, **oracle_kwargs):
+        self.truth = truth
+        self.kw = dict(n_surface_samples=n_surface_samples, n_render_points=n_render_points,
+                       **oracle_kwargs)
+        self.base = None
+        self.built: list = []
+
+    def __call__(self, params):
+        from surfemb_core.pipeline import FramePipeline, oracle_pipeline
+        from surfemb_core.pose import PoseEstimator
+
+        if self.base is None:
+            self.base = oracle_pipeline(params, truth=self.truth, **self.kw)
+        b = self.base
+        p = FramePipeline(b.query_model, b.surfaces, PoseEstimator(params.estimator,
+                                                                   params.device),
+                          params.pipeline, b.objects, params.device)
+        p.class_map, p.load_errors, p.meshes = dict(b.class_map), dict(b.load_errors), b.meshes
+        self.built.append(p)
+        return p
+
+    def set_truth(self, truth) -> None:
+        self.truth = truth
+        if self.base is not None:
+            self.base.query_model.set_truth(truth)
+
+
 class NodeGraph:
     """The node under test, a driver node and an executor thread (see the module docstring).
 
@@ -102,7 +143,7 @@ class NodeGraph:
 
     def __init__(self, pipeline_factory: Callable, parameters: Mapping | None = None,
                  node_name: str = "surfemb_node", input_reliable: bool = True,
-                 pose_topics: tuple[str, ...] = ()):
+                 pose_topics: tuple[str, ...] = (), namespace: str = ""):
         check_environment()
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
@@ -113,12 +154,15 @@ class NodeGraph:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=int(os.environ.get("ROS_DOMAIN_ID", "0")))
         overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
+        self.ns = namespace.rstrip("/")
         self.node = SurfEmbNode(node_name, pipeline_factory=pipeline_factory,
-                                context=self.context, parameter_overrides=overrides)
-        self.driver = rclpy.create_node(f"{node_name}_test_driver", context=self.context)
+                                context=self.context, parameter_overrides=overrides,
+                                namespace=self.ns or None)
+        self.driver = rclpy.create_node(f"{node_name}_test_driver", context=self.context,
+                                        namespace=self.ns or None)
         self.received: dict[str, list] = defaultdict(list)
         self._lock = threading.Lock()
-        self._make_io(node_name, input_reliable, pose_topics)
+        self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics)
         self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.driver)
@@ -149,12 +193,12 @@ class NodeGraph:
             "depth": d.create_publisher(Image, "depth", qin),
         }
         qout = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        outs = [("detections", Detection3DArray, f"/{name}/detections"),
-                ("poses", PoseArray, f"/{name}/poses"),
-                ("markers", MarkerArray, f"/{name}/markers"),
+        outs = [("detections", Detection3DArray, f"{name}/detections"),
+                ("poses", PoseArray, f"{name}/poses"),
+                ("markers", MarkerArray, f"{name}/markers"),
                 ("diagnostics", DiagnosticArray, "/diagnostics"),
                 ("rosout", Log, "/rosout")]
-        outs += [(f"pose/{p}", PoseStamped, f"/{name}/pose/{p}") for p in pose_topics]
+        outs += [(f"pose/{p}", PoseStamped, f"{name}/pose/{p}") for p in pose_topics]
         try:
             from tf2_msgs.msg import TFMessage
 
@@ -171,7 +215,8 @@ class NodeGraph:
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
             self.subs.append(d.create_subscription(typ, topic, self._keep(key), q))
         self._overlay_sub = None
-        self._overlay_topic = f"/{name}/debug/overlay"
+        self._overlay_topic = f"{name}/debug/overlay"
+        self.node_path = name  # fully qualified node name
 
     def _keep(self, key: str):
         def cb(msg):
@@ -251,12 +296,12 @@ class NodeGraph:
         if transition_id is not None:
             req.transition.id = int(transition_id)
         req.transition.label = label
-        return self.call(ChangeState, f"/{self.node.get_name()}/change_state", req, timeout)
+        return self.call(ChangeState, f"{self.node_path}/change_state", req, timeout)
 
     def get_state(self) -> str | None:
         from lifecycle_msgs.srv import GetState
 
-        r = self.call(GetState, f"/{self.node.get_name()}/get_state", GetState.Request())
+        r = self.call(GetState, f"{self.node_path}/get_state", GetState.Request())
         return None if r is None else r.current_state.label
 
     def set_parameters(self, values: Mapping) -> list:
@@ -266,7 +311,7 @@ class NodeGraph:
 
         req = SetParameters.Request(
             parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
-        r = self.call(SetParameters, f"/{self.node.get_name()}/set_parameters", req)
+        r = self.call(SetParameters, f"{self.node_path}/set_parameters", req)
         return None if r is None else list(r.results)
 
     def rosout_texts(self) -> list[str]:
