@@ -13,6 +13,7 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
 
 #: subcommand -> (module path, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -41,6 +42,15 @@ def _top_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def error_line(err: BaseException) -> str:
+    """One line for a user: the project error's message, or an OSError's reason and path(s)
+    (``Not a directory: out/file/sub``), without the ``[Errno N]`` prefix."""
+    if isinstance(err, OSError) and not hasattr(err, "path") and err.strerror:
+        paths = [str(p) for p in (err.filename, err.filename2) if p is not None]
+        return f"{err.strerror}: {' -> '.join(paths)}" if paths else err.strerror
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``surfemb <command> [args]``; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -65,8 +75,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(module.run(args) or 0)
-    except SurfEmbError as err:
-        print(f"surfemb {name}: error: {err}", file=sys.stderr)
+    except (SurfEmbError, OSError) as err:
+        # bad input and I/O failures: one line naming the path (the traceback with DEBUG)
+        level = logging.getLevelName(args.log_level.upper())
+        if isinstance(level, int) and level <= logging.DEBUG:
+            traceback.print_exc()
+        print(f"surfemb {name}: error: {error_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"surfemb {name}: interrupted", file=sys.stderr)

@@ -11,7 +11,6 @@ prints a table (per object and all targets pooled), writes ``OUT/scores.json`` a
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
@@ -43,9 +42,12 @@ def run(args: argparse.Namespace) -> int:
     from surfemb_core.bop.dataset import BopSplit
     from surfemb_core.bop.results import read_results_csv, read_test_targets
     from surfemb_core.eval.evaluate import EvalConfig, evaluate_results
-    from surfemb_core.eval.plots import plot_recall_curves, save_png
+    from surfemb_core.eval.plots import plot_recall_curves
+    from surfemb_core.io import save_png, write_json
     from surfemb_core.objects import load_bop_models
 
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after scoring
     root = Path(args.dataset)
     split = BopSplit(root, args.split)
     objects = load_bop_models(Path(args.models) if args.models else root / "models")
@@ -76,13 +78,11 @@ def run(args: argparse.Namespace) -> int:
     config = EvalConfig(metrics=metrics, vsd_delta=args.vsd_delta)
     report = evaluate_results(split, objects, results, targets, config,
                               progress=not args.no_progress)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     summary = report.to_dict()
     summary["results"] = str(Path(args.results))
     summary["dataset"] = str(root)
     summary["split"] = args.split
-    (out / "scores.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "scores.json", summary)  # strict JSON: a recall with no target is null
     save_png(out / "recall_curves.png", plot_recall_curves(report.curves))
     print(report.table())
     for note in report.skipped[:10]:

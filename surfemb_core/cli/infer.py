@@ -86,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     from surfemb_core.bop.dataset import BopSplit
     from surfemb_core.bop.results import read_detections_json
+    from surfemb_core.errors import SurfEmbError
     from surfemb_core.eval.infer import InferConfig, ObjectSurfaceSource, run_inference
     from surfemb_core.objects import load_bop_models
     from surfemb_core.pose import EstimatorConfig, PoseEstimator
@@ -128,4 +129,12 @@ def run(args: argparse.Namespace) -> int:
         "stage_times_s": {k: round(v, 3) for k, v in stats.stage_times_s.items()},
     }
     print(json.dumps(summary))
+    if stats.images_done == 0 and stats.images_skipped_resume == 0:
+        # nothing was written: say why in one line and fail (exit 1)
+        if stats.image_errors:
+            more = len(stats.image_errors) - 1
+            why = stats.image_errors[0] + (f" (and {more} more)" if more else "")
+            raise SurfEmbError(f"no image succeeded ({stats.images_failed} failed): {why}")
+        raise SurfEmbError(f"no image to process in {root / args.split} (check --scenes, "
+                           "--max-images and the detections)")
     return 0

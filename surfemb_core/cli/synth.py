@@ -65,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
     from surfemb_core.data.synth.run import generate_dataset, load_object_set, summary_dict
     from surfemb_core.errors import ConfigError
 
+    if args.preview and args.images < 1:
+        raise ConfigError(f"--preview needs at least one image (--images {args.images})")
     src = args.models or args.objects_yaml
     if src is None:
         raise ConfigError("give --models (BOP models folder or YAML) or --objects-yaml")

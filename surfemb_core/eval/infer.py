@@ -82,7 +82,17 @@ class InferConfig:
 
 @dataclass
 class InferStats:
-    """Counts and timings of a run (returned by :func:`run_inference`)."""
+    """Counts and timings of a run (returned by :func:`run_inference`).
+
+    Attributes:
+        images_done: images processed and written in this run.
+        images_skipped_resume: images already done by an earlier run (resume).
+        images_failed: images skipped because of an error; ``image_errors`` says why.
+        crops, poses, failures: crops run, poses written, crops the estimator found no pose for.
+        warnings: every warning of the run (image errors included), in order.
+        image_errors: one line per failed image.
+        image_times_s: seconds per processed image; stage_times_s: seconds per stage, summed.
+    """
 
     images_done: int = 0
     images_skipped_resume: int = 0
@@ -91,6 +101,7 @@ class InferStats:
     poses: int = 0
     failures: int = 0
     warnings: list[str] = field(default_factory=list)
+    image_errors: list[str] = field(default_factory=list)
     image_times_s: list[float] = field(default_factory=list)
     stage_times_s: dict[str, float] = field(default_factory=dict)
 
@@ -260,6 +271,7 @@ def run_inference(split, model, estimator, surfaces: ObjectSurfaceSource, out_cs
             msg = f"scene {scene_id} image {im_id}: skipped ({err})"
             log.warning(msg)
             stats.warnings.append(msg)
+            stats.image_errors.append(msg)
             stats.images_failed += 1
             continue
         rlog.append_image(scene_id, im_id, rows)

@@ -15,12 +15,20 @@ Key mapping (authors -> project), every tensor accounted for:
 - ``cnn.decoder<i>_<part>.*`` -> ``query_model.decoders.<i>.<part>.*``
 - ``mlps.<j>.*`` -> ``key_models.<j>.*``
 
+The rule: the file must hold exactly the authors' layout. Every tensor of it must be there
+(the torchvision encoder with its ``fc`` head, every duplicate of the encoder, every decoder
+part, every key model), and nothing else: a missing, unknown or differing tensor raises
+:class:`CheckpointError` with the count and the first names. ``emb_dim`` and ``n_objs`` are read
+from the tensors (the key models' output layer, the number of ``mlps.<j>``); hyper-parameters
+that disagree with them raise, missing ones are reported with a warning.
+
 The object ids are not in the files: the user supplies them (the authors used the sorted ids of
 the dataset's models); ``mlps.<j>`` / ``decoder<j>`` belong to the j-th id.
 """
 
 from __future__ import annotations
 
+import logging
 import re
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -31,7 +39,7 @@ from typing import Any
 import torch
 
 from surfemb_core.errors import CheckpointError
-from surfemb_core.models.checkpoint import safe_torch_load
+from surfemb_core.models.checkpoint import FORMAT_NAME, name_list, safe_torch_load
 from surfemb_core.models.resnet import BASE_WIDTHS
 from surfemb_core.models.surfemb import SurfEmbModel
 
@@ -57,6 +65,8 @@ _DECODER_PARTS = ("layer0_1x1", "layer1_1x1", "layer2_1x1", "layer3_1x1", "layer
                   "conv_last")
 _DECODER_RE = re.compile(r"^cnn\.decoder(\d+)_(" + "|".join(_DECODER_PARTS) + r")\.(.+)$")
 _MLP_RE = re.compile(r"^mlps\.(\d+)\.(.+)$")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,10 @@ def read_authors_checkpoint(path: str | Path) -> AuthorsCheckpoint:
     path = Path(path)
     with torch.serialization.safe_globals([(dict, p) for p in ATTRIBUTE_DICT_PATHS]):
         payload = safe_torch_load(path, what="authors' checkpoint")
+    if isinstance(payload, dict) and payload.get("format") == FORMAT_NAME:
+        raise CheckpointError(f"{path} is already a project checkpoint ({FORMAT_NAME}): use it "
+                              "as it is (--checkpoint, load_checkpoint); there is nothing to "
+                              "import")
     if not isinstance(payload, dict) or not isinstance(payload.get("state_dict"), dict):
         raise CheckpointError(f"{path}: not an authors' SurfEmb checkpoint (no 'state_dict')")
     hp = payload.get("hyper_parameters")
@@ -128,8 +142,26 @@ def read_authors_checkpoint(path: str | Path) -> AuthorsCheckpoint:
                              global_step=int(step) if isinstance(step, int) else 0)
 
 
+def _from_tensors(hp: Mapping[str, Any], name: str, value: int, source: str,
+                  where: str) -> int:
+    """``value`` read from the tensors, checked against the hyper-parameter ``name``."""
+    if name not in hp:
+        log.warning("%s: no '%s' hyper-parameter; using %d from %s", where, name, value, source)
+        return value
+    try:
+        given = int(hp[name])
+    except (TypeError, ValueError):
+        raise CheckpointError(f"{where}: hyper-parameter {name}={hp[name]!r} is not an "
+                              "integer") from None
+    if given != value:
+        raise CheckpointError(f"{where}: hyper-parameter {name}={given} but {source} give "
+                              f"{value}")
+    return given
+
+
 def _arch_from_authors(sd: Mapping[str, torch.Tensor], hp: Mapping[str, Any],
                        where: str) -> dict:
+    """Model settings from the tensors, cross-checked with the hyper-parameters."""
     mlp_name = hp.get("mlp_name", "siren")
     if mlp_name != "siren":
         raise CheckpointError(f"{where}: key model '{mlp_name}' is not supported (only 'siren')")
@@ -137,15 +169,37 @@ def _arch_from_authors(sd: Mapping[str, torch.Tensor], hp: Mapping[str, Any],
     if conv1 is None:
         raise CheckpointError(f"{where}: no 'cnn.base_model.conv1.weight' (not a SurfEmb file?)")
     width = conv1.shape[0] / BASE_WIDTHS[0]
+    mlp_ids = sorted({int(m.group(1)) for k in sd if (m := _MLP_RE.match(k))})
+    if not mlp_ids:
+        raise CheckpointError(f"{where}: no key model tensors (mlps.<j>.*)")
+    if mlp_ids != list(range(len(mlp_ids))):
+        raise CheckpointError(f"{where}: key models mlps.{mlp_ids} are not numbered 0..n-1")
+    hidden = [int(m.group(1)) for k in sd
+              if (m := re.match(r"^mlps\.0\.net\.(\d+)\.linear\.weight$", k))]
+    last = sd.get(f"mlps.0.net.{max(hidden) + 1 if hidden else 3}.weight")
+    if last is None or last.ndim != 2:
+        raise CheckpointError(f"{where}: no output layer of key model 0 (mlps.0.net.<n>.weight)")
+    emb_dim = _from_tensors(hp, "emb_dim", int(last.shape[0]),
+                            "the key models' output layer (mlps.0)", where)
+    n_objs = _from_tensors(hp, "n_objs", len(mlp_ids), "the key models (mlps.<j>)", where)
+    separate = bool(hp.get("separate_decoders", True))
+    conv_last = sd.get("cnn.decoder0_conv_last.weight")
+    if conv_last is not None:
+        want = emb_dim + 1 if separate else n_objs * (emb_dim + 1)
+        if int(conv_last.shape[0]) != want:
+            raise CheckpointError(
+                f"{where}: cnn.decoder0_conv_last has {int(conv_last.shape[0])} output channels, "
+                f"but emb_dim={emb_dim} with n_objs={n_objs} and "
+                f"{'separate decoders' if separate else 'a single decoder'} needs {want}")
     return dict(
-        emb_dim=int(hp.get("emb_dim", 12)),
+        emb_dim=emb_dim,
         width=float(width),
-        separate_decoders=bool(hp.get("separate_decoders", True)),
+        separate_decoders=separate,
         mlp_hidden_features=int(hp.get("mlp_hidden_features", 256)),
         mlp_hidden_layers=int(hp.get("mlp_hidden_layers", 2)),
         align_corners=bool(hp.get("align_corners", False)),
-        encoder_fc="cnn.base_model.fc.weight" in sd,
-    )
+        encoder_fc=True,  # the authors' torchvision encoder always carries its fc head
+    ), n_objs
 
 
 def authors_key_to_project(key: str) -> tuple[str | None, str | None]:
@@ -187,11 +241,10 @@ def import_authors_state_dict(state_dict: Mapping[str, torch.Tensor], hparams: M
             or shapes that do not fit.
     """
     obj_ids = [int(i) for i in obj_ids]
-    n_objs = int(hparams.get("n_objs", len(obj_ids)))
+    arch, n_objs = _arch_from_authors(state_dict, hparams, where)
     if n_objs != len(obj_ids):
         raise CheckpointError(f"{where}: the file has n_objs={n_objs} but {len(obj_ids)} object "
                               f"ids were given ({obj_ids})")
-    arch = _arch_from_authors(state_dict, hparams, where)
     model = SurfEmbModel(obj_ids, **arch)
     own = model.state_dict()
     mapped: dict[str, torch.Tensor] = {}
@@ -211,16 +264,23 @@ def import_authors_state_dict(state_dict: Mapping[str, torch.Tensor], hparams: M
         else:
             unexpected.append(k)
     if differing:
-        raise CheckpointError(f"{where}: duplicated encoder tensors differ: {differing[:3]}")
+        raise CheckpointError(f"{where}: duplicated encoder tensors differ "
+                              f"({name_list(differing, 3)})")
     unexpected += [k for k in state_dict
                    if authors_key_to_project(k)[0] is not None
                    and authors_key_to_project(k)[0] not in own]
     missing = sorted(set(own) - set(mapped))
-    if unexpected or missing:
+    # the authors' layout holds every encoder tensor twice: a missing duplicate is a missing
+    # tensor too (the file was edited or is not the authors')
+    missing_dups = sorted(dup + k[len(base):] for dup, base in _DUPLICATE_PREFIXES
+                          for k in state_dict if k.startswith(base)
+                          and dup + k[len(base):] not in state_dict)
+    if unexpected or missing or missing_dups:
         raise CheckpointError(
-            f"{where}: tensors do not fit a SurfEmb model with {n_objs} objects "
+            f"{where}: tensors do not fit the authors' SurfEmb layout with {n_objs} objects "
             f"({'separate decoders' if arch['separate_decoders'] else 'single decoder'}): "
-            f"unexpected {sorted(unexpected)[:6]}, missing {missing[:6]}")
+            f"unexpected {name_list(unexpected)}; missing {name_list(missing)}; missing "
+            f"encoder duplicates {name_list(missing_dups)}")
     for k, v in mapped.items():
         if tuple(v.shape) != tuple(own[k].shape):
             raise CheckpointError(f"{where}: tensor for {k} has shape {tuple(v.shape)}, "

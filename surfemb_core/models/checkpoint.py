@@ -120,6 +120,15 @@ class LoadedCheckpoint:
                               f"(ids {[o.obj_id for o in self.objects]})")
 
 
+def name_list(names: Iterable[str], k: int = 6) -> str:
+    """``"3: a, b, c"`` or ``"40: a, b, c, d, e, f, ... (34 more)"``: a count and the first
+    ``k`` names, sorted, for error messages."""
+    names = sorted(names)
+    shown = ", ".join(names[:k])
+    more = f", ... ({len(names) - k} more)" if len(names) > k else ""
+    return f"{len(names)}: {shown}{more}" if names else "none"
+
+
 def _check_plain(x: Any, where: str) -> None:
     if isinstance(x, _PLAIN):
         return
@@ -366,7 +375,7 @@ def model_from_spec(spec: dict, state_dict: Mapping[str, torch.Tensor],
     unexpected = sorted(set(state_dict) - set(own))
     if missing or unexpected:
         raise CheckpointError(f"{path}: state dict does not match the spec's architecture: "
-                              f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+                              f"missing {name_list(missing)}; unexpected {name_list(unexpected)}")
     sd = {}
     for k, v in state_dict.items():
         if tuple(v.shape) != tuple(own[k].shape):

@@ -59,13 +59,20 @@ class QueryOutput:
 def normalize_crops(crops_rgb, device: torch.device | str | None = None) -> torch.Tensor:
     """RGB crops -> ImageNet-normalised network input.
 
+    The arithmetic runs in float64 and the result is rounded once to float32, as the authors'
+    pipeline does (their numpy normalisation is float64), so that the same uint8 crop gives
+    bit-identical network inputs here and there.
+
     Args:
         crops_rgb: (B, H, W, 3) uint8 RGB, or float RGB in [0, 1]; numpy array or tensor.
             A single (H, W, 3) crop is accepted too.
         device: target device (default: the input's, CPU for numpy).
 
     Returns:
-        (B, 3, H, W) float32 tensor.
+        (B, 3, H, W) float32 tensor, ``((rgb / 255 - mean) / std)`` channel-first.
+
+    Raises:
+        ShapeError: not (B, H, W, 3) or (H, W, 3).
     """
     x = torch.from_numpy(np.ascontiguousarray(crops_rgb)) if isinstance(
         crops_rgb, np.ndarray) else torch.as_tensor(crops_rgb)
@@ -75,10 +82,15 @@ def normalize_crops(crops_rgb, device: torch.device | str | None = None) -> torc
         raise ShapeError(f"crops must be (B, H, W, 3) RGB, got {tuple(x.shape)}")
     if device is not None:
         x = x.to(device)
-    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-    mean = torch.tensor(IMAGENET_MEAN, device=x.device)
-    std = torch.tensor(IMAGENET_STD, device=x.device)
-    return ((x - mean) / std).permute(0, 3, 1, 2).contiguous()
+    if x.device.type == "mps":  # no float64 there
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        mean = torch.tensor(IMAGENET_MEAN, device=x.device)
+        std = torch.tensor(IMAGENET_STD, device=x.device)
+    else:
+        x = x.double() / 255.0 if x.dtype == torch.uint8 else x.double()
+        mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float64, device=x.device)
+        std = torch.tensor(IMAGENET_STD, dtype=torch.float64, device=x.device)
+    return ((x - mean) / std).float().permute(0, 3, 1, 2).contiguous()
 
 
 def _model_device(model: torch.nn.Module) -> torch.device:

@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 
 from surfemb_core.bop.dataset import BopSplit
+from surfemb_core.errors import ConfigError
+from surfemb_core.io import save_png
 
 
 def _palette(i: int) -> tuple[int, int, int]:
@@ -50,6 +52,9 @@ def contact_sheet(root: str | Path, split: str, out_path: str | Path, n: int = 1
 
     Returns:
         The path written.
+
+    Raises:
+        ConfigError: the split has no image. OSError: the PNG cannot be written.
     """
     bs = BopSplit(root, split)
     tiles = []
@@ -65,14 +70,11 @@ def contact_sheet(root: str | Path, split: str, out_path: str | Path, n: int = 1
         h = int(round(tile.shape[0] * tile_width / tile.shape[1]))
         tiles.append(cv2.resize(tile, (tile_width, h), interpolation=cv2.INTER_AREA))
     if not tiles:
-        raise ValueError(f"{root}/{split} has no images to preview")
+        raise ConfigError(f"{Path(root) / split} has no images to preview")
     th, tw = tiles[0].shape[:2]
     rows = -(-len(tiles) // cols)
     sheet = np.zeros((rows * th, min(cols, len(tiles)) * tw, 3), np.uint8)
     for i, t in enumerate(tiles):
         r, c = divmod(i, cols)
         sheet[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = t[:th, :tw]
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    return out_path
+    return save_png(out_path, sheet)

@@ -126,3 +126,60 @@ def test_run_inference_is_deterministic(setup, monkeypatch):
     assert [(r.obj_id, r.score) for r in ra] == [(r.obj_id, r.score) for r in rb]
     for x, y in zip(ra, rb):
         np.testing.assert_array_equal(x.pose.t_cam_obj, y.pose.t_cam_obj)
+
+
+def _one_error_line(err: str, name: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"surfemb {name}: error: ")
+    return lines[0]
+
+
+def test_infer_fails_when_no_image_succeeds(setup, monkeypatch, capsys):
+    import shutil
+
+    tmp, root, objects, model, ckpt = setup
+    data = tmp / "bad_gt"
+    shutil.copytree(root, data)
+    (data / "test" / "000001" / "scene_gt.json").write_text("{ not json")
+    out = tmp / "res_none.csv"
+    rc = main(_fast_cli_args(data, ckpt, out) + ["--gt-boxes"])
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out.strip().splitlines()[-1])
+    assert summary["images_done"] == 0 and summary["images_failed"] == 2
+    assert rc == 1
+    line = _one_error_line(captured.err, "infer")
+    assert "no image succeeded (2 failed)" in line and "scene_gt.json" in line
+    # a run with nothing to do at all fails too
+    rc = main(_fast_cli_args(root, ckpt, tmp / "res_empty.csv") + ["--gt-boxes", "--scenes",
+                                                                    "42"])
+    assert rc == 1 and "no image to process" in _one_error_line(capsys.readouterr().err,
+                                                                 "infer")
+
+
+def test_unwritable_outputs_and_folders_give_one_line(setup, capsys):
+    tmp, root, objects, model, ckpt = setup
+    afile = tmp / "afile"
+    afile.write_text("x")
+    # infer --out where a folder is a file: an OSError, one line naming the path
+    rc = main(_fast_cli_args(root, ckpt, afile / "res.csv") + ["--gt-boxes"])
+    line = _one_error_line(capsys.readouterr().err, "infer")
+    assert rc == 1 and str(afile) in line and "Traceback" not in line
+    # eval --out afile/sub fails before scoring, in one line
+    args = ["eval", "--results", str(tmp / "none.csv"), "--dataset", str(root), "--split",
+            "test", "--out", str(afile / "sub"), "--no-progress"]
+    assert main(args) == 1
+    line = _one_error_line(capsys.readouterr().err, "eval")
+    assert "Not a directory" in line and str(afile / "sub") in line
+    # --log-level DEBUG keeps the traceback
+    assert main(args + ["--log-level", "DEBUG"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err
+    assert err.strip().splitlines()[-1].startswith("surfemb eval: error: Not a directory")
+    # eval --results <a folder> says so (not "file not found")
+    (tmp / "resdir").mkdir(exist_ok=True)
+    args = ["eval", "--results", str(tmp / "resdir"), "--dataset", str(root), "--split",
+            "test", "--out", str(tmp / "ev_dir"), "--no-progress"]
+    assert main(args) == 1
+    line = _one_error_line(capsys.readouterr().err, "eval")
+    assert "is a folder, not a results CSV file" in line and "not found" not in line

@@ -253,3 +253,61 @@ def test_import_errors(tmp_path):
     od = OrderedDict(sd)  # OrderedDict state dicts are fine
     torch.save({"state_dict": od, "hyper_parameters": hp}, tmp_path / "od.ckpt")
     assert read_authors_checkpoint(tmp_path / "od.ckpt").kind == "compact"
+
+
+def test_layout_rule_every_tensor_present(tmp_path):
+    """docs/models.md: missing tensors raise, duplicates and the fc head included."""
+    theirs = make_authors(2, True, seed=3)
+    hp = hparams(2, True)
+    sd = dict(theirs.state_dict())
+    no_dups = {k: v for k, v in sd.items() if not k.startswith("cnn.layer2.")}
+    n_cut = len(sd) - len(no_dups)
+    assert n_cut == 30                                   # the 30 duplicated layer2 tensors
+    with pytest.raises(CheckpointError, match=rf"missing encoder duplicates {n_cut}: "
+                                              r"cnn\.layer2\.0\.bn1\.bias, .*\(24 more\)"):
+        import_authors_state_dict(no_dups, hp, [1, 2])
+    no_fc = {k: v for k, v in sd.items() if not k.startswith("cnn.base_model.fc.")}
+    with pytest.raises(CheckpointError, match=r"missing 2: query_model\.encoder\.fc\.bias"):
+        import_authors_state_dict(no_fc, hp, [1, 2])
+    bad = dict(sd)
+    for i in range(8):
+        bad[f"cnn.decoder0_extra{i}.weight"] = torch.zeros(1)
+    with pytest.raises(CheckpointError, match=r"unexpected 8: .*\(2 more\)"):
+        import_authors_state_dict(bad, hp, [1, 2])
+
+
+def test_emb_dim_and_n_objs_come_from_the_tensors(caplog):
+    import logging
+
+    theirs = make_authors(2, True, seed=4)
+    sd = dict(theirs.state_dict())
+    hp = {k: v for k, v in hparams(2, True).items() if k not in ("emb_dim", "n_objs")}
+    with caplog.at_level(logging.WARNING):
+        ours, _ = import_authors_state_dict(sd, hp, [1, 2])
+    assert ours.emb_dim == E and ours.n_objs == 2          # not the default 12
+    msgs = " ".join(r.getMessage() for r in caplog.records)
+    assert "no 'emb_dim' hyper-parameter; using 5" in msgs and "no 'n_objs'" in msgs
+    _assert_same_outputs(theirs, ours, 2)
+    with pytest.raises(CheckpointError, match=r"emb_dim=12 but the key models' output layer"):
+        import_authors_state_dict(sd, dict(hparams(2, True), emb_dim=12), [1, 2])
+    with pytest.raises(CheckpointError, match="n_objs=2 but 1 object ids"):
+        import_authors_state_dict(sd, hp, [1])             # without n_objs: counted, checked
+    # a decoder whose output does not fit the key models' emb_dim names emb_dim
+    bad = dict(sd)
+    bad["cnn.decoder0_conv_last.weight"] = bad["cnn.decoder0_conv_last.weight"][:-1]
+    with pytest.raises(CheckpointError, match=r"conv_last has 5 output channels, but "
+                                              r"emb_dim=5 .* needs 6"):
+        import_authors_state_dict(bad, hparams(2, True), [1, 2])
+
+
+def test_project_checkpoint_given_to_import_gets_a_hint(tmp_path, capsys):
+    from surfemb_core.models import SurfEmbModel
+    from surfemb_core.models.checkpoint import save_checkpoint
+
+    p = save_checkpoint(tmp_path / "mine.pt", SurfEmbModel([1], width=0.125,
+                                                           mlp_hidden_features=16))
+    with pytest.raises(CheckpointError, match="already a project checkpoint"):
+        read_authors_checkpoint(p)
+    rc = cli_main(["import-checkpoint", "--authors", str(p), "--obj-ids", "1", "--out",
+                   str(tmp_path / "o.pt")])
+    assert rc == 1 and "already a project checkpoint" in capsys.readouterr().err

@@ -143,3 +143,13 @@ def test_key_cache_is_bounded_and_hashes_weights_once(monkeypatch):
     assert len(calls) == 3
     with pytest.raises(ShapeError):
         ObjectKeyCache(max_entries=0)
+
+
+def test_normalisation_is_float64_then_cast_as_the_authors():
+    """uint8 crops give exactly the authors' float64-normalised input, rounded once."""
+    rgb = np.random.default_rng(3).integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
+    ref = ((rgb / 255.0 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225]))
+    ref = ref.astype(np.float32).transpose(0, 3, 1, 2)
+    out = normalize_crops(rgb)
+    assert out.dtype == torch.float32
+    np.testing.assert_array_equal(out.numpy(), ref)
