@@ -1,25 +1,36 @@
-"""Pose estimator benchmark on synthetic oracle crops: per-stage seconds, peak memory, accuracy.
+"""Pose estimator benchmark: a family of synthetic oracle conditions, accuracy and seconds.
 
-Run: ``python -m benchmarks.estimator [--crops 10] [--samples 75000] [--threads N]
-[--devices cpu,cuda] [--settings default,fast]``.
+Run: ``python -m benchmarks.estimator [--crops 6] [--samples 75000] [--conditions all]
+[--configs default,authors] [--threads N] [--device cpu] [--loaded-crops 4] [--inter-op]``.
 
-Each crop renders the mug asset (obj 1) at a random pose into a 224 x 224 crop; queries are
-``20 x`` unit random Fourier features of the rendered object coordinates plus noise, with a
-horizontal band (20 % of the object height) of pure-noise queries as an occluder; mask logits
-+-6 from the full silhouette; keys are the same features at the 75,000 even surface samples.
-Wall-clock figures are medians over crops (first crop excluded as warm-up when there are more
-than two); ``cpu`` is this process's CPU time over all threads, which a loaded machine
-disturbs less. ``peak_rss_mb`` is the process's high-water mark (ru_maxrss: torch's allocations
-included), ``est_rss_mb`` the increase over the RSS before the first estimate. CUDA runs only
-when available. The last printed line is JSON.
+Every condition renders an object at random poses into 224 x 224 crops and builds oracle network
+outputs (``surfemb_core.pose.synthetic``): queries ``scale x`` unit random Fourier features of the
+rendered object coordinates plus noise, keys the same features at the surface samples. The
+conditions (``CONDITIONS``): sharp and soft distributions (query scale 5-25, noise up to the
+signal), Poisson-disk and area-uniform samples, a mesh of overlapping parts (interior samples),
+a thin plate, a small object (<= 40 px), truncation at the crop border, a confident mask over
+strong-noise occluded queries, a rotationally symmetric can (recall up to symmetry), RGB-D with a
+10 % depth error, and the issue's held-out mix (overlapping parts, area-uniform samples, scale
+25, noise 1.1 per dimension, mask +-4, a strong-noise band).
+
+Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best hypothesis
+(before refinement) and of the final pose, median wall and CPU seconds per crop. ``default`` is
+``EstimatorConfig()``; ``authors`` the authors' configuration of the same method on the same
+inputs (``EstimatorConfig.authors()``: every hypothesis scored, one refinement of the best).
+The loaded mode times the default setting on ``--loaded-crops`` sharp crops while a second
+process keeps both cores busy (two spinning workers). ``--inter-op`` also times one frame of 4
+crops through ``estimate_batch`` sequentially and with inter-op workers.
+Give ``cat /proc/loadavg`` beside every figure: the load average is printed and in the JSON.
+CUDA runs when ``--device cuda`` and a GPU is present. The last printed line is JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import multiprocessing as mp
 import os
-import resource
 import time
 from pathlib import Path
 
@@ -29,133 +40,290 @@ import torch
 import surfemb_core
 from surfemb_core.eval.metrics import mspd, mssd
 from surfemb_core.objects.model import load_bop_models
-from surfemb_core.objects.sampling import even_surface_samples
+from surfemb_core.objects.sampling import even_surface_samples, uniform_surface_samples
 from surfemb_core.pose import EstimatorConfig, PoseEstimator
-from surfemb_core.pose.synthetic import fourier_key_fn, make_oracle_crop, oracle_surface
+from surfemb_core.pose.synthetic import (
+    axial_key_fn,
+    fourier_key_fn,
+    make_oracle_crop,
+    multipart_object,
+    oracle_surface,
+    plate_object,
+)
 
-STAGES = ("prepare", "normalisers", "sampling", "p3p", "scoring", "refine", "total")
+E = 12
+STRONG = 1.0 / np.sqrt(E)  # x query_scale: a band as strong as the signal
+
+# name: object, sample kind, key function, crop keywords, identifiable, sharp
+CONDITIONS: dict[str, dict] = {
+    "sharp": dict(obj="mug", crop=dict(query_scale=20.0, noise=0.05, band=0.2)),
+    "scale25_noisy": dict(obj="mug", crop=dict(query_scale=25.0, noise=0.15, band=0.0)),
+    "soft": dict(obj="mug", crop=dict(query_scale=5.0, noise=1.0, band=0.0), sharp=False),
+    "uniform_samples": dict(obj="mug", samples="uniform", crop=dict(query_scale=20.0)),
+    "multipart": dict(obj="multipart", crop=dict(query_scale=20.0)),
+    "thin_plate": dict(obj="plate", crop=dict(query_scale=20.0)),
+    "small_40px": dict(obj="mug", crop=dict(query_scale=20.0, span=36 / 224)),
+    "truncated": dict(obj="mug", crop=dict(query_scale=20.0, band=0.0, truncate=0.35)),
+    "occluded_confident_mask": dict(
+        obj="mug", crop=dict(query_scale=20.0, band=0.35, band_noise=20.0 * STRONG)
+    ),
+    "symmetric": dict(obj="can", keys="axial", crop=dict(query_scale=20.0), symmetric=True),
+    "rgbd_10pct": dict(
+        obj="mug", crop=dict(query_scale=20.0, depth_noise=0.10, depth_dropout=0.1)
+    ),
+    "heldout": dict(
+        obj="multipart", samples="uniform",
+        crop=dict(query_scale=25.0, noise=1.1 * np.sqrt(E) / 25.0, mask_logit=4.0, band=0.25,
+                  band_noise=25.0 * STRONG),
+        sharp=False,
+    ),  # fmt: skip
+}
 
 
-def _rss_mb() -> float:
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except OSError:
-        return float("nan")
+def authors_config() -> EstimatorConfig:
+    """The authors' configuration (falls back to ``score_all=True`` for older estimators)."""
+    if hasattr(EstimatorConfig, "authors"):
+        return EstimatorConfig.authors()
+    return EstimatorConfig(score_all=True)
 
 
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def _hog(stop) -> None:  # pragma: no cover - runs in a child process
+    x = 0
+    while not stop.is_set():
+        for _ in range(100_000):
+            x += 1
+
+
+class CpuHog:
+    """Two spinning worker processes (both cores busy) for the loaded mode."""
+
+    def __init__(self, n: int = 2):
+        ctx = mp.get_context("spawn")
+        self.stop = ctx.Event()
+        self.procs = [ctx.Process(target=_hog, args=(self.stop,), daemon=True) for _ in range(n)]
+
+    def __enter__(self):
+        for p in self.procs:
+            p.start()
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        for p in self.procs:
+            p.join(5)
+            if p.is_alive():
+                p.terminate()
+
+
+class _Object:
+    """Object, surface samples, keys and a renderer for one condition."""
+
+    def __init__(self, obj, samples: str, keys: str, n: int, renderer, seed: int):
+        self.obj = obj
+        if samples == "uniform":
+            ss = uniform_surface_samples(obj, n, np.random.default_rng(seed))
+        else:
+            ss = even_surface_samples(obj, n)
+        self.points, self.normals = ss.points, ss.normals
+        self.key_fn = (axial_key_fn if keys == "axial" else fourier_key_fn)(E, 1.0, seed=0)
+        self.surface = oracle_surface(ss.points, ss.normals, obj.diameter, self.key_fn,
+                                      obj.normalize)  # fmt: skip
+        self.verts = np.asarray(obj.mesh.vertices)
+        self.renderer = renderer
+
+    def render(self, K, pose, res):
+        r = self.renderer.render_object(self.obj, K, pose, res, res)
+        return r.coords, r.mask, r.depth
+
+    def crop(self, rng, **kw):
+        return make_oracle_crop(
+            rng, self.points, self.normals, self.obj.diameter, self.key_fn, self.obj.normalize,
+            self.render if self.renderer is not None else None, **kw,
+        )  # fmt: skip
+
+
+def _objects() -> dict:
+    bop = load_bop_models(Path(surfemb_core.__file__).parent / "assets" / "objects")
+    return {"mug": bop[1], "can": bop[3], "multipart": multipart_object(), "plate": plate_object()}
+
+
+def _evaluate(est, crops, scene, syms, seed0: int, generator_device: str) -> list[dict]:
+    rows = []
+    d = scene.obj.diameter
+    for i, c in enumerate(crops):
+        g = torch.Generator(device=generator_device).manual_seed(seed0 + i)
+        c0 = time.process_time()
+        r = est.estimate(c.obs, scene.surface, g)
+        cpu = time.process_time() - c0
+        ok = r.pose is not None
+        K = c.obs.K_crop
+        rows.append(
+            {
+                "total": r.timings.get("total", float("nan")),
+                "cpu": cpu,
+                "refine": r.timings.get("refine", float("nan")),
+                "mssd": mssd(r.pose, c.pose, scene.verts, syms) / d if ok else np.inf,
+                "mspd_init": mspd(r.initial_pose, c.pose, K, scene.verts, syms) if ok else np.inf,
+                "mspd": mspd(r.pose, c.pose, K, scene.verts, syms) if ok else np.inf,
+            }
+        )
+    return rows
+
+
+def _summary(rows: list[dict]) -> dict:
+    timed = rows[1:] if len(rows) > 2 else rows  # first crop: warm-up
+    return {
+        "recall": float(np.mean([r["mssd"] < 0.1 for r in rows])),
+        "median_mspd_init_px": float(np.median([r["mspd_init"] for r in rows])),
+        "median_mspd_px": float(np.median([r["mspd"] for r in rows])),
+        "median_total_s": float(np.median([r["total"] for r in timed])),
+        "median_cpu_s": float(np.median([r["cpu"] for r in timed])),
+        "median_refine_s": float(np.median([r["refine"] for r in timed])),
+        "crops": len(rows),
+    }
+
+
+def _inter_op(est_cfg, scene, crops, device) -> dict:
+    """One frame of crops through estimate_batch: sequential vs inter-op workers."""
+    out = {}
+    obs = [c.obs for c in crops]
+    surfs = [scene.surface] * len(crops)
+    for workers in (1, 2):
+        cfg = dataclasses.replace(est_cfg, **({"batch_workers": workers}
+                                              if hasattr(est_cfg, "batch_workers") else {}))
+        est = PoseEstimator(cfg, device=device)
+        est.estimate_batch(obs[:1], surfs[:1], torch.Generator().manual_seed(0))  # warm-up
+        t0, c0 = time.perf_counter(), time.process_time()
+        est.estimate_batch(obs, surfs, torch.Generator().manual_seed(0))
+        out[f"workers_{workers}"] = {
+            "frame_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0,
+            "crops": len(crops),
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--crops", type=int, default=10)
+    p.add_argument("--crops", type=int, default=6, help="crops per condition")
     p.add_argument("--samples", type=int, default=75_000)
+    p.add_argument("--conditions", default="all", help="comma list or 'all'")
+    p.add_argument("--configs", default="default,authors")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
-    p.add_argument("--devices", default="cpu,cuda")
-    p.add_argument("--settings", default="default,fast")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (cuda: skipped without GPU)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--loaded-crops", type=int, default=4, help="0 skips the loaded mode")
+    p.add_argument("--inter-op", action="store_true")
     p.add_argument("--no-render", action="store_true", help="point z-buffer instead of GL")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE",
+        help="override a field of the default configuration (repeatable), e.g. refine_top_k=1",
+    )  # fmt: skip
     args = p.parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    threads = torch.get_num_threads()
-
-    obj = load_bop_models(Path(surfemb_core.__file__).parent / "assets" / "objects")[1]
-    ss = even_surface_samples(obj, args.samples)
-    key_fn = fourier_key_fn(12, 1.0, seed=0)
-    surface = oracle_surface(ss.points, ss.normals, obj.diameter, key_fn, obj.normalize)
-    verts = np.asarray(obj.mesh.vertices)
-    render = None
+    device = args.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        print(f"device {device} not available: CUDA run skipped")
+        out = {"device": device, "skipped": "no CUDA device"}
+        print(json.dumps(out))
+        return out
+    renderer = None
     if not args.no_render:
         try:
             from surfemb_core.render.renderer import Renderer
 
             renderer = Renderer()
-
-            def render(K, pose, res):
-                r = renderer.render_object(obj, K, pose, res, res)
-                return r.coords, r.mask, r.depth
         except Exception as e:  # noqa: BLE001 - any GL failure: fall back to points
             print(f"renderer unavailable ({e}); point z-buffer crops")
-    rng = np.random.default_rng(args.seed)
-    crops = [
-        make_oracle_crop(rng, ss.points, ss.normals, obj.diameter, key_fn, obj.normalize, render)
-        for _ in range(args.crops)
-    ]
-    settings = {"default": EstimatorConfig(), "fast": EstimatorConfig.fast()}
-    devices = [d for d in args.devices.split(",") if d != "cuda" or torch.cuda.is_available()]
+    names = list(CONDITIONS) if args.conditions == "all" else args.conditions.split(",")
+    overrides = {}
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        overrides[k] = json.loads(v) if v[:1] in "-0123456789tf[" else v
+    configs = {"default": EstimatorConfig(**overrides), "authors": authors_config()}
+    configs = {k: configs[k] for k in args.configs.split(",")}
+    objects = _objects()
+    scenes: dict[tuple, _Object] = {}
+    load0 = os.getloadavg()
     print(
-        f"obj 1 (mug), M={len(ss)} samples, {args.crops} crops 224x224, torch threads {threads}, "
-        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+        f"{args.crops} crops per condition, 224 x 224, ~{args.samples} samples, torch threads "
+        f"{torch.get_num_threads()}, device {device}, load average {load0[0]:.2f} on "
+        f"{os.cpu_count()} cores"
     )
-    rss0 = _rss_mb()
-    runs = []
-    for dev in devices:
-        for name in args.settings.split(","):
-            est = PoseEstimator(settings[name], device=dev)
-            if dev == "cuda":
-                torch.cuda.reset_peak_memory_stats()
-            rows = []
-            for i, c in enumerate(crops):
-                g = torch.Generator().manual_seed(args.seed + i)
-                c0 = time.process_time()
-                r = est.estimate(c.obs, surface, g)
-                cpu = time.process_time() - c0
-                ok = r.pose is not None
-                rows.append(
-                    {
-                        **{k: r.timings.get(k, float("nan")) for k in STAGES},
-                        **{"cpu_" + k: r.cpu_timings.get(k, float("nan")) for k in STAGES},
-                        "cpu": cpu,
-                        "mssd": mssd(r.pose, c.pose, verts) / obj.diameter if ok else np.inf,
-                        "mspd_init": mspd(r.initial_pose, c.pose, c.obs.K_crop, verts)
-                        if ok
-                        else np.inf,
-                        "mspd": mspd(r.pose, c.pose, c.obs.K_crop, verts) if ok else np.inf,
-                    }
-                )
-            timed = rows[1:] if len(rows) > 2 else rows
-            keys = (*STAGES, *("cpu_" + k for k in STAGES), "cpu")
-            med = {k: float(np.median([r[k] for r in timed])) for k in keys}
-            run = {
-                "device": dev,
-                "setting": name,
-                "crops": len(rows),
-                "median_s": med,
-                "mssd_recall_0.1d": float(np.mean([r["mssd"] < 0.1 for r in rows])),
-                "median_mspd_init_px": float(np.median([r["mspd_init"] for r in rows])),
-                "median_mspd_px": float(np.median([r["mspd"] for r in rows])),
-                "peak_rss_mb": _peak_rss_mb(),
-                "est_rss_mb": _peak_rss_mb() - rss0,
-            }
-            if dev == "cuda":
-                run["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
-            runs.append(run)
-            print(f"\n[{dev} / {name}] medians over {len(timed)} crops (s):")
-            print("  wall: " + "  ".join(f"{k} {med[k]:.3f}" for k in STAGES))
-            print("  cpu:  " + "  ".join(f"{k} {med['cpu_' + k]:.3f}" for k in STAGES))
-            print(
-                f"  MSSD recall@0.1d {run['mssd_recall_0.1d']:.2f}, median MSPD "
-                f"{run['median_mspd_init_px']:.2f} px -> {run['median_mspd_px']:.2f} px refined, "
-                f"peak RSS {run['peak_rss_mb']:.0f} MB (+{run['est_rss_mb']:.0f} MB)"
+    results: dict[str, dict] = {}
+    all_rows: dict[str, list] = {k: [] for k in configs}
+    for name in names:
+        spec = CONDITIONS[name]
+        skey = (spec["obj"], spec.get("samples", "poisson"), spec.get("keys", "fourier"))
+        if skey not in scenes:
+            scenes[skey] = _Object(objects[skey[0]], skey[1], skey[2], args.samples, renderer,
+                                   args.seed)  # fmt: skip
+        scene = scenes[skey]
+        syms = scene.obj.symmetries.transforms(2.0) if spec.get("symmetric") else None
+        rng = np.random.default_rng(args.seed + 1000 * list(CONDITIONS).index(name))
+        crops = [scene.crop(rng, **spec["crop"]) for _ in range(args.crops)]
+        res = {"identifiable": spec.get("identifiable", True), "sharp": spec.get("sharp", True)}
+        for cname, cfg in configs.items():
+            est = PoseEstimator(cfg, device=device)
+            rows = _evaluate(est, crops, scene, syms, args.seed, "cpu")
+            all_rows[cname] += rows[1:] if len(rows) > 2 else rows
+            res[cname] = _summary(rows)
+        res["load_average"] = os.getloadavg()[0]
+        results[name] = res
+        line = f"{name:24s} load {res['load_average']:.2f}"
+        for cname in configs:
+            s = res[cname]
+            line += (
+                f" | {cname}: recall {s['recall']:.2f} MSPD {s['median_mspd_init_px']:.2f} -> "
+                f"{s['median_mspd_px']:.2f} px, {s['median_total_s']:.2f} s "
+                f"(cpu {s['median_cpu_s']:.2f})"
             )
-    head = runs[0]
-    out = {
-        "device": head["device"],
-        "setting": head["setting"],
-        "crops": head["crops"],
-        "samples": len(ss),
-        "threads": threads,
-        "load_average": os.getloadavg()[0],
-        "median_total_s": head["median_s"]["total"],
-        "median_refine_s": head["median_s"]["refine"],
-        "median_cpu_s": head["median_s"]["cpu"],
-        "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
-        "mssd_recall_0.1d": head["mssd_recall_0.1d"],
-        "runs": runs,
+        print(line, flush=True)
+    out: dict = {
+        "device": device,
+        "crops_per_condition": args.crops,
+        "samples": args.samples,
+        "threads": torch.get_num_threads(),
+        "overrides": overrides,
+        "num_threads_config": getattr(EstimatorConfig(), "num_threads", None),
+        "load_average_start": load0[0],
+        "load_average_end": os.getloadavg()[0],
     }
+    if "default" in configs:
+        out["median_total_s"] = float(np.median([r["total"] for r in all_rows["default"]]))
+        out["median_cpu_s"] = float(np.median([r["cpu"] for r in all_rows["default"]]))
+    if args.loaded_crops > 0 and "default" in configs:
+        scene = scenes.get(("mug", "poisson", "fourier")) or _Object(
+            objects["mug"], "poisson", "fourier", args.samples, renderer, args.seed
+        )
+        rng = np.random.default_rng(args.seed + 99)
+        crops = [scene.crop(rng, **CONDITIONS["sharp"]["crop"]) for _ in range(args.loaded_crops)]
+        est = PoseEstimator(configs["default"], device=device)
+        with CpuHog(2):
+            la = os.getloadavg()[0]
+            rows = _evaluate(est, crops, scene, None, args.seed, "cpu")
+            la = max(la, os.getloadavg()[0])
+        s = _summary(rows)
+        out["median_total_loaded_s"] = s["median_total_s"]
+        out["loaded"] = {**s, "load_average": la}
+        print(f"loaded (2 spinning workers beside it, load {la:.2f}): median "
+              f"{s['median_total_s']:.2f} s per crop (cpu {s['median_cpu_s']:.2f} s), "
+              f"recall {s['recall']:.2f}")  # fmt: skip
+    if args.inter_op and "default" in configs:
+        scene = scenes.get(("mug", "poisson", "fourier")) or _Object(
+            objects["mug"], "poisson", "fourier", args.samples, renderer, args.seed
+        )
+        rng = np.random.default_rng(args.seed + 77)
+        crops = [scene.crop(rng, **CONDITIONS["sharp"]["crop"]) for _ in range(4)]
+        out["inter_op"] = _inter_op(configs["default"], scene, crops, device)
+        out["inter_op"]["load_average"] = os.getloadavg()[0]
+        print("inter-op:", out["inter_op"])
+    for cname in configs:
+        out[f"recall_{cname}"] = {n: results[n][cname]["recall"] for n in names}
+    out["conditions"] = results
     print(json.dumps(out))
     return out
 

@@ -67,8 +67,47 @@ class EstimatorConfig:
         chunk_keys: keys per tile when computing softmax normalisers (cache sized).
         num_threads: torch intra-op threads during ``estimate`` (restored afterwards; this is
             process-global, so do not run other torch work in parallel threads meanwhile).
-            0 (default) leaves torch's setting alone. On a CPU shared with other busy processes
-            1 can be several times faster than 2 (see docs/python_api.md).
+            Default 1: one intra-op thread per estimate (measured: on a 2-core CPU shared
+            with other busy processes, 2 threads were up to 8x slower than 1, and on a quiet
+            one at most about 1.3x faster; see docs/python_api.md). 0 leaves torch's setting.
+        hypothesis_keys: sample correspondences from (and compute the scoring normalisers
+            over) an even subset of this many surface samples; 0 (authors) uses all of them.
+            The subset's normalisers are rescaled by ``M / hypothesis_keys`` (the authors'
+            refinement estimate). Refinement always uses every sample.
+        span_of_mask: the span rule is relative to the extent of the sampled mask region
+            (when smaller than the crop) instead of the crop side, so small objects
+            (<= 40 px in a 224 px crop) keep hypotheses. False is the authors' rule.
+        small_object_window: when the mask region is small (its extent x 1.5 is less than
+            2/3 of the crop side), hypotheses and scoring work on a window around it at a
+            finer factor (down to full resolution) with the same working side, so a 40 px
+            object in a 224 px crop is not reduced to 13 pixels; the depth rule then takes
+            1.5 x the mask extent as the crop side (the box a detector would give; the crop
+            side otherwise prunes every pose of an object spanning less than half the crop).
+            False: the whole crop at ``downsample`` (the authors).
+        refine_top_k: refine the best hypothesis and the next ``refine_top_k - 1`` distinct
+            ones (each ``refine_explore_rounds`` times with ``refine_explore_points`` points),
+            keep the best by ``refine_select``, then refine the winner once more with the
+            visible surface re-selected and ``refine_max_points`` points. 1: only the best
+            hypothesis is refined, once (the authors).
+        refine_explore_rounds: refinements of each candidate in the exploration (each
+            re-selects the visible surface at the previous result).
+        refine_explore_points: visible surface points per exploration refinement.
+        refine_select: criterion that picks among the refined candidates: ``"score"`` (the
+            hypothesis score ``s_M / log 2 + s_C / log |S|`` re-evaluated at the refined
+            pose: the same criterion as hypothesis ranking, with the mask term that makes
+            poses with different visible surfaces comparable) or ``"likelihood"`` (the mean
+            refinement log-likelihood of each candidate's own visible surface).
+        distinct_angle_deg: two hypotheses are the same basin when their rotations differ
+            by less than this and their translations by less than
+            ``distinct_translation x diameter``.
+        distinct_translation: see ``distinct_angle_deg``.
+        prior_n_samples: with a prior (warm start, ``estimate(..., prior=...)``) at most this
+            many correspondence sets are drawn ...
+        prior_max_scored: ... and at most this many sampled hypotheses are scored beside the
+            prior poses (tracking at lower cost).
+        batch_workers: ``estimate_batch`` runs the per-crop stages of this many crops at once
+            in worker threads (inter-op parallelism; 1 = one after the other). Results do not
+            depend on it.
     """
 
     gamma: float = 1.5
@@ -98,7 +137,19 @@ class EstimatorConfig:
     depth_iterations: int = 2
     chunk_pixels: int = 64
     chunk_keys: int = 4_096
-    num_threads: int = 0
+    num_threads: int = 1
+    hypothesis_keys: int = 0
+    span_of_mask: bool = True
+    small_object_window: bool = True
+    refine_top_k: int = 3
+    refine_explore_rounds: int = 1
+    refine_explore_points: int = 1_500
+    refine_select: str = "score"
+    distinct_angle_deg: float = 15.0
+    distinct_translation: float = 0.1
+    prior_n_samples: int = 1_000
+    prior_max_scored: int = 100
+    batch_workers: int = 1
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ConfigError:
@@ -114,6 +165,8 @@ class EstimatorConfig:
                 raise bad(f.name, "must be a finite number")
             if f.type in ("bool",) and not isinstance(v, bool):
                 raise bad(f.name, "must be a bool")
+            if f.type in ("str",) and not isinstance(v, str):
+                raise bad(f.name, "must be a str")
         if self.gamma <= 0:
             raise bad("gamma", "must be > 0")
         for name in (
@@ -130,6 +183,12 @@ class EstimatorConfig:
             "refine_max_points",
             "chunk_pixels",
             "chunk_keys",
+            "refine_top_k",
+            "refine_explore_rounds",
+            "refine_explore_points",
+            "prior_n_samples",
+            "prior_max_scored",
+            "batch_workers",
         ):
             if getattr(self, name) < 1:
                 raise bad(name, "must be >= 1")
@@ -137,6 +196,12 @@ class EstimatorConfig:
             raise bad("sampling_chunk", "must be >= 0")
         if self.num_threads < 0:
             raise bad("num_threads", "must be >= 0")
+        if self.hypothesis_keys < 0:
+            raise bad("hypothesis_keys", "must be >= 0")
+        if self.refine_select not in ("score", "likelihood"):
+            raise bad("refine_select", "must be 'score' or 'likelihood'")
+        if not self.distinct_angle_deg >= 0 or not self.distinct_translation >= 0:
+            raise bad("distinct_angle_deg", "distinct_angle_deg and distinct_translation >= 0")
         if self.refine_max_iter < 0:
             raise bad("refine_max_iter", "must be >= 0")
         if self.mask_max_pool % 2 != 1:
@@ -164,3 +229,19 @@ class EstimatorConfig:
     def fast(cls) -> EstimatorConfig:
         """A faster setting: fewer hypotheses, a shorter refinement."""
         return cls(n_samples=3_000, max_scored=300, refine_max_iter=30)
+
+    @classmethod
+    def authors(cls, **overrides) -> EstimatorConfig:
+        """The authors' configuration of the method (benchmark reference).
+
+        Every hypothesis scored (``score_all``), all keys, the span rule on the crop side,
+        one refinement of the best hypothesis. The speed-only choices of this
+        implementation (tiling, point subset in scoring) are kept: they do not change what
+        is computed beyond float rounding and the scoring subset.
+        """
+        kw = dict(
+            score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
+            refine_top_k=1,
+        )  # fmt: skip
+        kw.update(overrides)
+        return cls(**kw)

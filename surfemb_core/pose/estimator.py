@@ -10,16 +10,25 @@ Stages (each timed in ``PoseEstimate.timings``):
    sets at a time, until ``max_scored`` survived or ``n_samples`` were drawn.
 4. ``p3p``: batched closed-form P3P, the fourth correspondence picks the solution; pruning.
 5. ``scoring``: point z-buffer of a surface subset, ``s = s_M / log 2 + s_C / log |S|``.
-6. ``refine``: BFGS on the visible surface's correspondence log-likelihood (full resolution).
+6. ``refine``: BFGS on the visible surface's correspondence log-likelihood (full resolution):
+   the top ``refine_top_k`` distinct hypotheses are refined, the best by ``refine_select``
+   (the score re-evaluated at the refined pose) is refined once more with its visible surface
+   re-selected and more points.
 7. ``depth``: with a depth crop, shift along the viewing ray to match the sensor.
+
+``estimate_batch`` runs the stages per crop but computes the normalisers of all crops that
+share a surface in one tiled pass, and may run the per-crop stages in worker threads.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -27,11 +36,12 @@ import torch.nn.functional as F
 
 from surfemb_core.errors import ConfigError, ShapeError
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.geometry.rotations import rotation_angle
 from surfemb_core.pose.config import EstimatorConfig
 from surfemb_core.pose.depth import adjust_depth
 from surfemb_core.pose.distributions import augment_keys, normalisers
 from surfemb_core.pose.hypotheses import Candidates, CorrespondenceSampler, make_hypotheses
-from surfemb_core.pose.refine import refine_pose
+from surfemb_core.pose.refine import refine_pose, refinement_image
 from surfemb_core.pose.scoring import (
     corr_scores,
     mask_scores,
@@ -82,6 +92,181 @@ class _Timer:
         self.times["total"] = sum(v for k, v in self.times.items() if k != "total")
         self.cpu["total"] = sum(v for k, v in self.cpu.items() if k != "total")
 
+    def add(self, name: str, wall: float, cpu: float) -> None:
+        """Book time measured elsewhere (a stage shared by a batch of crops)."""
+        self.times[name] = self.times.get(name, 0.0) + wall
+        self.cpu[name] = self.cpu.get(name, 0.0) + cpu
+        self.t, self.c = time.perf_counter(), time.process_time()
+
+
+Prior = Pose | Sequence[Pose] | None
+
+
+def _as_priors(prior: Prior) -> list[Pose]:
+    if prior is None:
+        return []
+    if isinstance(prior, Pose):
+        return [prior]
+    out = list(prior)
+    for p in out:
+        if not isinstance(p, Pose):
+            raise ShapeError(f"prior must be a Pose or a sequence of Poses, got {type(p)}")
+    return out
+
+
+def crop_generators(generator: torch.Generator | None, n: int) -> list[torch.Generator]:
+    """The per-crop generators ``estimate_batch`` derives from one generator.
+
+    ``estimate_batch(obs, surfaces, g)[i]`` equals ``estimate(obs[i], surfaces[i], gens[i])``
+    with ``gens = crop_generators(g_copy, len(obs))`` and ``g_copy`` a generator in the same
+    state as ``g``: one 63-bit seed per crop is drawn from ``generator`` (on its device).
+
+    Args:
+        generator: source generator (None: a CPU generator seeded with 0).
+        n: number of crops.
+
+    Returns:
+        n fresh generators on the source generator's device.
+    """
+    if generator is None:
+        generator = torch.Generator().manual_seed(0)
+    seeds = torch.randint(
+        0, 2**63 - 1, (n,), generator=generator, device=generator.device, dtype=torch.int64
+    ).tolist()
+    return [torch.Generator(device=generator.device).manual_seed(int(s)) for s in seeds]
+
+
+@dataclass
+class _Prepared:
+    """One crop after ``prepare`` (internal)."""
+
+    obs: CropObservation
+    surface: ObjectSurface
+    timer: _Timer
+    mask: torch.Tensor  # (H, W) logits
+    queries: torch.Tensor  # (H, W, E)
+    q_ds: torch.Tensor  # (h, w, E)
+    h: int
+    w: int
+    K_ds: np.ndarray
+    depth_side: float  # crop side in working pixels (the depth rule's s)
+    log_pos: torch.Tensor  # (h, w)
+    log_pos_mp: torch.Tensor
+    log_neg_mp: torch.Tensor
+    prob: torch.Tensor  # (h * w,)
+    cand: torch.Tensor  # (P,) long candidate pixels
+    points: torch.Tensor
+    normals: torch.Tensor
+    keys: torch.Tensor
+    hsub: torch.Tensor | None  # hypothesis key subset (indices) or None
+    keys_aug: torch.Tensor  # augmented hypothesis keys
+    lse_corr: float  # log(M / m) of the subset
+
+
+class _Scorer:
+    """Scores poses of one crop: ``s = s_M / log 2 + s_C / log |S|`` (internal)."""
+
+    def __init__(self, est: PoseEstimator, pc: _Prepared, lse: torch.Tensor, generator):
+        cfg = est.config
+        self.cfg = cfg
+        M = pc.points.shape[0]
+        self.M = M
+        self.pc = pc
+        self.lse = lse
+        area = float(pc.prob.sum())
+        n_dec = int(
+            min(M, max(cfg.min_score_points, math.ceil(cfg.score_points_per_pixel * 2 * area)))
+        )
+        dev = pc.points.device
+        if n_dec < M:
+            sub = torch.randperm(M, generator=generator, device=generator.device)[:n_dec]
+            sub = sub.to(dev)
+        else:
+            sub = torch.arange(M, device=dev)
+        self.pts_dec = pc.points[sub]
+        self.keys_score = torch.cat([pc.keys[sub], pc.keys.new_ones(n_dec, 1)], dim=1)
+        self.K_ds_t = torch.from_numpy(pc.K_ds).to(dev)
+        if cfg.exact_background_normalisers or cfg.background_norm_keys >= M:
+            self.keys_bg, self.bg_corr = augment_keys(pc.keys), 0.0
+        else:
+            bsub = torch.linspace(0, M - 1, cfg.background_norm_keys, device=dev).round().long()
+            self.keys_bg = augment_keys(pc.keys[bsub])
+            self.bg_corr = math.log(M / cfg.background_norm_keys)
+        self.q_flat = pc.q_ds.reshape(-1, pc.q_ds.shape[2])
+        self.nbr = None
+
+    def indices(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        pc, hb = self.pc, self.cfg.hypothesis_batch
+        nh = R.shape[0]
+        idx = torch.empty(nh, pc.h * pc.w, dtype=torch.long, device=R.device)
+        for i in range(0, nh, hb):
+            idx[i : i + hb] = zbuffer_indices(
+                R[i : i + hb], t[i : i + hb], self.pts_dec, self.K_ds_t.float(), pc.h, pc.w
+            )
+        return idx
+
+    def corr(self, idx: torch.Tensor) -> torch.Tensor:
+        """``s_C`` of the hypotheses with z-buffers ``idx`` (B, h * w)."""
+        pc, cfg = self.pc, self.cfg
+        pool = cfg.mask_max_pool
+        cov = (idx >= 0).any(dim=0).view(1, 1, pc.h, pc.w).float()
+        if pool > 1:
+            cov = F.max_pool2d(cov, pool, 1, pool // 2)
+        need = ((cov.view(-1) > 0) & torch.isnan(self.lse)).nonzero()[:, 0]
+        if need.numel() > 0 or self.nbr is None:
+            if need.numel() > 0:
+                # background pixels (mask probability < min_mask_prob): estimated from an
+                # even key subset unless exact_background_normalisers
+                self.lse[need], _ = normalisers(
+                    self.q_flat[need], self.keys_bg, None, cfg.chunk_pixels, cfg.chunk_keys
+                )
+                self.lse[need] += self.bg_corr
+            self.nbr = neighbour_table(
+                pc.q_ds, torch.nan_to_num(self.lse, nan=0.0).view(pc.h, pc.w), pool
+            )
+        return corr_scores(idx, self.keys_score, self.nbr)
+
+    def mask(self, idx: torch.Tensor) -> torch.Tensor:
+        pc = self.pc
+        return mask_scores(idx >= 0, pc.log_pos_mp.reshape(-1), pc.log_neg_mp.reshape(-1))
+
+    def total(self, s_m: torch.Tensor, s_c: torch.Tensor) -> torch.Tensor:
+        return s_m / math.log(2.0) + s_c / math.log(self.M)
+
+    def rescore(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Total scores (B,) float64 of poses (B, 3, 3), (B, 3) (every one scored)."""
+        dev = self.pc.points.device
+        Rt = torch.as_tensor(R, device=dev).float()
+        tt = torch.as_tensor(t, device=dev).float()
+        idx = self.indices(Rt, tt)
+        covered = (idx >= 0).any(dim=1)
+        tot = self.total(self.mask(idx), self.corr(idx)).double()
+        return torch.where(covered, tot, -math.inf).cpu().numpy()
+
+
+def distinct_top(
+    hyps: PoseHypotheses, k: int, angle_deg: float, translation: float
+) -> list[int]:
+    """Indices of the best ``k`` hypotheses that are pairwise distinct (greedy, best first).
+
+    Two hypotheses are the same when their rotations differ by less than ``angle_deg`` and
+    their translations by less than ``translation`` (mm). Only finite scores are considered.
+    """
+    # scored hypotheses come first (best first): stop at the first non-finite score
+    fin = np.isfinite(hyps.score)
+    n = len(fin) if fin.all() else int(np.argmin(fin))
+    alive = np.ones(n, dtype=bool)
+    keep: list[int] = []
+    R, t = hyps.R_cam_obj[:n], hyps.t_cam_obj[:n]
+    while len(keep) < k and alive.any():
+        i = int(np.flatnonzero(alive)[0])
+        keep.append(i)
+        ang = np.degrees(rotation_angle(R[i][None], R))
+        same = (ang < angle_deg) & (np.linalg.norm(t - t[i], axis=1) < translation)
+        alive &= ~same
+        alive[i] = False
+    return keep
+
 
 class PoseEstimator:
     """SurfEmb pose estimation from correspondence distributions.
@@ -94,6 +279,7 @@ class PoseEstimator:
         >>> est = PoseEstimator(EstimatorConfig(), device="cpu")
         >>> res = est.estimate(obs, surface, torch.Generator().manual_seed(0))
         >>> res.pose.R_cam_obj, res.pose.t_cam_obj  # or res.failure when res.pose is None
+        >>> res = est.estimate(obs_next, surface, gen, prior=res.pose)  # warm start (tracking)
     """
 
     def __init__(self, config: EstimatorConfig | None = None, device: str | torch.device = "cpu"):
@@ -125,12 +311,27 @@ class PoseEstimator:
             cpu_timings=timer.cpu,
         )
 
+    @contextlib.contextmanager
+    def _threads(self):
+        """Run with ``config.num_threads`` torch intra-op threads (restored afterwards)."""
+        n = self.config.num_threads
+        before = torch.get_num_threads()
+        if n > 0 and n != before:
+            torch.set_num_threads(n)
+            try:
+                yield
+            finally:
+                torch.set_num_threads(before)
+        else:
+            yield
+
     # ------------------------------------------------------------------ API
     def estimate(
         self,
         obs: CropObservation,
         surface: ObjectSurface,
         generator: torch.Generator | None = None,
+        prior: Prior = None,
     ) -> PoseEstimate:
         """Estimate the pose of one object in one crop.
 
@@ -141,47 +342,127 @@ class PoseEstimator:
             generator: torch generator for all random draws (any device; None means a CPU
                 generator seeded with 0). The same seed gives the same hypotheses, bit for bit,
                 on the same device.
+            prior: warm start: a ``Pose`` (or a sequence of them) in the camera frame, e.g.
+                the previous frame's estimate. The prior poses join the hypotheses (unpruned)
+                and at most ``prior_n_samples`` sets are drawn and ``prior_max_scored``
+                sampled hypotheses scored beside them, so tracking costs less; a prior that
+                no longer fits simply loses to the sampled hypotheses.
 
         Returns:
             A ``PoseEstimate``; ``pose`` is None and ``failure`` says why when the input has
             non-finite values, no pixel is likely object, or no hypothesis survives.
 
         Raises:
-            ShapeError: the query and key dimensions differ, or the crop is smaller than the
-                downsampling factor.
+            ShapeError: the query and key dimensions differ, the crop is smaller than the
+                downsampling factor, or ``prior`` is not a Pose / sequence of Poses.
         """
-        n_threads = self.config.num_threads
-        if n_threads > 0 and n_threads != torch.get_num_threads():
-            before = torch.get_num_threads()
-            torch.set_num_threads(n_threads)
-            try:
-                return self._estimate(obs, surface, generator)
-            finally:
-                torch.set_num_threads(before)
-        return self._estimate(obs, surface, generator)
+        priors = _as_priors(prior)
+        with self._threads():
+            pc = self._prepare(obs, surface)
+            if isinstance(pc, PoseEstimate):
+                return pc
+            lse_c, block_log = normalisers(
+                pc.q_ds.reshape(-1, pc.q_ds.shape[2])[pc.cand], pc.keys_aug, self.config.gamma,
+                self.config.chunk_pixels, self.config.chunk_keys,
+            )  # fmt: skip
+            pc.timer.lap("normalisers")
+            return self._finish(pc, lse_c, block_log, generator, priors)
 
-    def _estimate(
+    def estimate_batch(
         self,
-        obs: CropObservation,
-        surface: ObjectSurface,
-        generator: torch.Generator | None,
-    ) -> PoseEstimate:
+        observations: Sequence[CropObservation],
+        surfaces: Sequence[ObjectSurface],
+        generator: torch.Generator | None = None,
+        priors: Sequence[Prior] | None = None,
+    ) -> list[PoseEstimate]:
+        """Estimate poses for several crops (for example all detections of a frame).
+
+        The softmax normalisers of all crops that share a surface object are computed in one
+        tiled pass (each crop's pixels start a new tile, so every crop's values are those of
+        :meth:`estimate`); the other stages run per crop, in ``config.batch_workers`` worker
+        threads when > 1. Each result equals ``estimate(observations[i], surfaces[i],
+        crop_generators(generator, n)[i], priors[i])`` bit for bit (on CPU; tested).
+
+        Args:
+            observations: one observation per crop.
+            surfaces: the object surface of each crop (same length).
+            generator: source of the per-crop generators (:func:`crop_generators`): one
+                seed per crop is drawn from it, whatever the number of workers.
+            priors: optional warm-start prior per crop (a ``Pose``, a sequence of poses, or
+                None), same length.
+
+        Returns:
+            One ``PoseEstimate`` per crop, in order.
+        """
+        n = len(observations)
+        if len(surfaces) != n:
+            raise ShapeError(f"{n} observations but {len(surfaces)} surfaces")
+        if priors is None:
+            priors = [None] * n
+        if len(priors) != n:
+            raise ShapeError(f"{n} observations but {len(priors)} priors")
+        plist = [_as_priors(p) for p in priors]
+        gens = crop_generators(generator, n)
+        cfg = self.config
+        with self._threads():
+            preps = [self._prepare(o, s) for o, s in zip(observations, surfaces)]
+            # one normaliser pass per surface: each crop's rows padded to whole tiles
+            groups: dict[int, list[int]] = {}
+            for i, pc in enumerate(preps):
+                if isinstance(pc, _Prepared):
+                    groups.setdefault(id(pc.surface), []).append(i)
+            norms: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+            for members in groups.values():
+                t0, c0 = time.perf_counter(), time.process_time()
+                parts, spans, row = [], [], 0
+                for i in members:
+                    pc = preps[i]
+                    q = pc.q_ds.reshape(-1, pc.q_ds.shape[2])[pc.cand]
+                    pad = -q.shape[0] % cfg.chunk_pixels
+                    parts += [q, q.new_zeros(pad, q.shape[1])]
+                    spans.append((row, q.shape[0]))
+                    row += q.shape[0] + pad
+                ka = preps[members[0]].keys_aug
+                lse_all, bl_all = normalisers(
+                    torch.cat(parts), ka, cfg.gamma, cfg.chunk_pixels, cfg.chunk_keys
+                )
+                if self.device.type == "cuda":
+                    torch.cuda.synchronize()
+                wall = (time.perf_counter() - t0) / len(members)
+                cpu = (time.process_time() - c0) / len(members)
+                for i, (r0, m) in zip(members, spans):
+                    norms[i] = (lse_all[r0 : r0 + m], bl_all[r0 : r0 + m])
+                    preps[i].timer.add("normalisers", wall, cpu)
+
+            def finish(i: int) -> PoseEstimate:
+                pc = preps[i]
+                if not isinstance(pc, _Prepared):
+                    return pc
+                if cfg.num_threads > 0:
+                    torch.set_num_threads(cfg.num_threads)  # OpenMP count is per thread
+                return self._finish(pc, *norms[i], gens[i], plist[i])
+
+            if cfg.batch_workers > 1 and n > 1:
+                with ThreadPoolExecutor(min(cfg.batch_workers, n)) as pool:
+                    return list(pool.map(finish, range(n)))
+            return [finish(i) for i in range(n)]
+
+    # ------------------------------------------------------------------ stages
+    def _prepare(self, obs: CropObservation, surface: ObjectSurface) -> _Prepared | PoseEstimate:
         cfg = self.config
         timer = _Timer(self.device)
-        if generator is None:
-            generator = torch.Generator().manual_seed(0)
         if not isinstance(obs, CropObservation) or not isinstance(surface, ObjectSurface):
             raise ShapeError("estimate takes a CropObservation and an ObjectSurface")
-        H, W = obs.height, obs.width
         E = int(obs.queries.shape[2])
         if E != surface.emb_dim:
             raise ShapeError(
                 f"query dimension {E} does not match the key dimension {surface.emb_dim}"
             )
         s = cfg.downsample
-        if H < s or W < s:
-            raise ShapeError(f"crop {H}x{W} is smaller than the downsampling factor {s}")
-        dev = self.device
+        if obs.height < s or obs.width < s:
+            raise ShapeError(
+                f"crop {obs.height}x{obs.width} is smaller than the downsampling factor {s}"
+            )
         mask = self._tensor(obs.mask_logits)
         queries = self._tensor(obs.queries)
         if not bool(torch.isfinite(queries).all()):
@@ -192,17 +473,42 @@ class PoseEstimator:
         normals = self._tensor(surface.normals)
         keys = self._tensor(surface.keys)
         M = points.shape[0]
-        diameter = surface.diameter
 
-        # -- prepare: downsample, pooled mask log-probabilities
+        # -- prepare: (window), downsample, pooled mask log-probabilities
+        H, W = obs.height, obs.width
+        K_work = np.array(obs.K_crop, dtype=np.float64)
+        valid = None if obs.valid is None else self._tensor(obs.valid)
+        if valid is not None:  # outside the image: never object
+            mask = torch.where(valid > 0.5, mask, torch.full_like(mask, -30.0))
+        q_work, m_work, v_work = queries, mask, valid
+        depth_ref = float(max(H, W))
+        if cfg.small_object_window:
+            fg = (torch.sigmoid(mask) >= max(cfg.min_mask_prob, 1e-30)).nonzero()
+            target = math.ceil(max(H, W) / s)  # working side at the default factor
+            if fg.shape[0] > 0:
+                ext = int((fg.max(dim=0).values - fg.min(dim=0).values).max()) + 1
+                side = max(target, math.ceil(1.5 * ext))
+                # the depth rule's reference side: the mask region as a detector box would be
+                depth_ref = min(depth_ref, 1.5 * ext)
+                if side * 1.0 < max(H, W) / 1.5:  # small object: a window at a finer factor
+                    s = max(1, min(s, round(side / target)))
+                    side = s * target  # the working image keeps the default side
+                    cy, cx = fg.float().mean(dim=0).tolist()
+                    y0 = int(min(max(0, round(cy - side / 2)), max(0, H - side)))
+                    x0 = int(min(max(0, round(cx - side / 2)), max(0, W - side)))
+                    q_work = queries[y0 : y0 + side, x0 : x0 + side]
+                    m_work = mask[y0 : y0 + side, x0 : x0 + side]
+                    if valid is not None:
+                        v_work = valid[y0 : y0 + side, x0 : x0 + side]
+                    K_work[0, 2] -= x0
+                    K_work[1, 2] -= y0
         if s > 1:
-            q_ds = F.avg_pool2d(queries.permute(2, 0, 1)[None], s)[0].permute(1, 2, 0)
-            m_ds = F.avg_pool2d(mask[None, None], s)[0, 0]
+            q_ds = F.avg_pool2d(q_work.permute(2, 0, 1)[None], s)[0].permute(1, 2, 0)
+            m_ds = F.avg_pool2d(m_work[None, None], s)[0, 0]
         else:
-            q_ds, m_ds = queries, mask
+            q_ds, m_ds = q_work, m_work
         q_ds = q_ds.contiguous()
         h, w = m_ds.shape
-        K_ds = downsample_intrinsics(obs.K_crop, s)
         pool = cfg.mask_max_pool
         log_pos = F.logsigmoid(m_ds)
         log_neg = F.logsigmoid(-m_ds)
@@ -211,44 +517,90 @@ class PoseEstimator:
             log_neg_mp = F.max_pool2d(log_neg[None], pool, 1, pool // 2)[0]
         else:
             log_pos_mp, log_neg_mp = log_pos, log_neg
+        if v_work is not None:  # pixels mostly outside the image do not enter s_M
+            v_ds = F.avg_pool2d(v_work[None, None], s)[0, 0] if s > 1 else v_work
+            log_pos_mp = torch.where(v_ds >= 0.5, log_pos_mp, 0.0)
+            log_neg_mp = torch.where(v_ds >= 0.5, log_neg_mp, 0.0)
         prob = torch.sigmoid(m_ds).reshape(-1)
         cand = (prob >= max(cfg.min_mask_prob, 1e-30)).nonzero()[:, 0]
-        timer.lap("prepare")
         if cand.numel() == 0:
+            timer.lap("prepare")
             return self._fail(
                 f"no pixel has mask probability >= {cfg.min_mask_prob} (all background)", timer
             )
+        m = cfg.hypothesis_keys
+        if 0 < m < M:
+            hsub = torch.linspace(0, M - 1, m, device=points.device).round().long()
+            keys_aug = augment_keys(keys[hsub])
+            lse_corr = math.log(M / m)
+        else:
+            hsub, keys_aug, lse_corr = None, augment_keys(keys), 0.0
+        timer.lap("prepare")
+        return _Prepared(
+            obs, surface, timer, mask, queries, q_ds, h, w,
+            downsample_intrinsics(K_work, s), depth_ref / s, log_pos, log_pos_mp, log_neg_mp,
+            prob, cand,
+            points, normals, keys, hsub, keys_aug, lse_corr,
+        )  # fmt: skip
 
-        # -- normalisers of the candidate pixels (+ sharpened block masses for sampling)
-        q_flat = q_ds.reshape(-1, E)
-        keys_aug = augment_keys(keys)
-        lse_c, block_log = normalisers(
-            q_flat[cand], keys_aug, cfg.gamma, cfg.chunk_pixels, cfg.chunk_keys
-        )
+    def _finish(
+        self,
+        pc: _Prepared,
+        lse_c: torch.Tensor,
+        block_log: torch.Tensor,
+        generator: torch.Generator | None,
+        priors: list[Pose],
+    ) -> PoseEstimate:
+        cfg = self.config
+        timer = pc.timer
+        dev = self.device
+        if generator is None:
+            generator = torch.Generator().manual_seed(0)
+        h, w, cand = pc.h, pc.w, pc.cand
+        E = pc.q_ds.shape[2]
+        q_flat = pc.q_ds.reshape(-1, E)
         lse = torch.full((h * w,), math.nan, device=dev)
-        lse[cand] = lse_c
-        timer.lap("normalisers")
+        lse[cand] = lse_c + pc.lse_corr
+        surface = pc.surface
+        diameter = surface.diameter
+        pts_h = pc.points if pc.hsub is None else pc.points[pc.hsub]
+        nrm_h = pc.normals if pc.hsub is None else pc.normals[pc.hsub]
 
         # -- sampling + P3P + pruning, in chunks until max_scored hypotheses survive
-        K_ds_t = torch.from_numpy(K_ds).to(dev)
-        chunk = cfg.n_samples if cfg.sampling_chunk == 0 else cfg.sampling_chunk
+        n_samples, max_scored = cfg.n_samples, cfg.max_scored
+        if priors:
+            n_samples = min(n_samples, cfg.prior_n_samples)
+            max_scored = min(max_scored, cfg.prior_max_scored)
+        K_ds_t = torch.from_numpy(pc.K_ds).to(dev)
+        chunk = n_samples if cfg.sampling_chunk == 0 else cfg.sampling_chunk
         Rs, ts = [], []
+        if priors:
+            Rs.append(torch.as_tensor(np.stack([p.R_cam_obj for p in priors]), device=dev))
+            ts.append(torch.as_tensor(np.stack([p.t_cam_obj for p in priors]), device=dev))
         n_pruned = {"span": 0, "p3p": 0, "depth": 0, "facing": 0}
         drawn = survived = 0
+        span_side = float(max(h, w))
+        if cfg.span_of_mask:
+            xs, ys = cand % w, cand // w
+            ext = max(int(xs.max() - xs.min()) + 1, int(ys.max() - ys.min()) + 1)
+            span_side = min(span_side, float(ext))
         sampler = CorrespondenceSampler(
-            log_pos.reshape(-1)[cand], q_flat[cand], lse_c, block_log, keys_aug, cfg.gamma
+            pc.log_pos.reshape(-1)[cand], q_flat[cand], lse_c, block_log, pc.keys_aug, cfg.gamma
         )
-        while drawn < cfg.n_samples and survived < cfg.max_scored:
-            k = min(chunk, cfg.n_samples - drawn)
+        while drawn < n_samples and survived < max_scored:
+            k = min(chunk, n_samples - drawn)
             rows, pts = sampler.draw(4 * k, generator)
             pix = cand[rows]
             xy = torch.stack([pix % w, pix // w], dim=1).double().view(k, 4, 2)
-            obj_pts = points[pts].double().view(k, 4, 3)
-            obj_nrm = normals[pts].double().view(k, 4, 3)
+            obj_pts = pts_h[pts].double().view(k, 4, 3)
+            obj_nrm = nrm_h[pts].double().view(k, 4, 3)
             timer.lap("sampling")
-            part = make_hypotheses(xy, obj_pts, obj_nrm, K_ds_t, max(h, w), diameter, cfg)
-            Rs.append(part.R[: cfg.max_scored - survived])
-            ts.append(part.t[: cfg.max_scored - survived])
+            part = make_hypotheses(
+                xy, obj_pts, obj_nrm, K_ds_t, pc.depth_side, diameter, cfg, span_side,
+                max_scored - survived,
+            )  # fmt: skip
+            Rs.append(part.R)
+            ts.append(part.t)
             for name, v in part.n_pruned.items():
                 n_pruned[name] += v
             drawn += k
@@ -264,61 +616,25 @@ class PoseEstimator:
             )
 
         # -- scoring
-        area = float(prob.sum())
-        n_dec = int(
-            min(M, max(cfg.min_score_points, math.ceil(cfg.score_points_per_pixel * 2 * area)))
-        )
-        if n_dec < M:
-            sub = torch.randperm(M, generator=generator, device=generator.device)[:n_dec]
-            sub = sub.to(dev)
-        else:
-            sub = torch.arange(M, device=dev)
-        pts_dec = points[sub]
-        keys_score = torch.cat([keys[sub], keys.new_ones(n_dec, 1)], dim=1)
+        scorer = _Scorer(self, pc, lse, generator)
         R_all = cands.R.float()
         t_all = cands.t.float()
         nh = R_all.shape[0]
         hb = cfg.hypothesis_batch
-        idx_all = torch.empty(nh, h * w, dtype=torch.long, device=dev)
-        for i in range(0, nh, hb):
-            idx_all[i : i + hb] = zbuffer_indices(
-                R_all[i : i + hb], t_all[i : i + hb], pts_dec, K_ds_t.float(), h, w
-            )
-        s_m = mask_scores(idx_all >= 0, log_pos_mp.reshape(-1), log_neg_mp.reshape(-1))
+        idx_all = scorer.indices(R_all, t_all)
+        s_m = scorer.mask(idx_all)
         covered = (idx_all >= 0).any(dim=1)
         bound = torch.where(covered, s_m / math.log(2.0), -math.inf)  # s_C <= 0
         order_m = torch.argsort(bound, descending=True, stable=True)
         s_c = torch.full((nh,), math.nan, dtype=s_m.dtype, device=dev)
-        if cfg.exact_background_normalisers or cfg.background_norm_keys >= M:
-            keys_bg, bg_corr = keys_aug, 0.0
-        else:
-            bsub = torch.linspace(0, M - 1, cfg.background_norm_keys, device=dev).round().long()
-            keys_bg = augment_keys(keys[bsub])
-            bg_corr = math.log(M / cfg.background_norm_keys)
         best = -math.inf
-        nbr = None
         for i in range(0, nh, hb):
             sel = order_m[i : i + hb]
             if not cfg.score_all and float(bound[sel[0]]) <= best:
                 break  # no later hypothesis can beat the best total score
-            idx = idx_all[sel]
-            cov = (idx >= 0).any(dim=0).view(1, 1, h, w).float()
-            if pool > 1:
-                cov = F.max_pool2d(cov, pool, 1, pool // 2)
-            need = ((cov.view(-1) > 0) & torch.isnan(lse)).nonzero()[:, 0]
-            if need.numel() > 0 or nbr is None:
-                if need.numel() > 0:
-                    # background pixels (mask probability < min_mask_prob): estimated from an
-                    # even key subset unless exact_background_normalisers
-                    lse[need], _ = normalisers(
-                        q_flat[need], keys_bg, None, cfg.chunk_pixels, cfg.chunk_keys
-                    )
-                    lse[need] += bg_corr
-                nbr = neighbour_table(q_ds, torch.nan_to_num(lse, nan=0.0).view(h, w), pool)
-            s_c[sel] = corr_scores(idx, keys_score, nbr)
-            tot = s_m[sel] / math.log(2.0) + s_c[sel] / math.log(M)
-            best = max(best, float(tot.max()))
-        score = (s_m / math.log(2.0) + s_c / math.log(M)).double()
+            s_c[sel] = scorer.corr(idx_all[sel])
+            best = max(best, float(scorer.total(s_m[sel], s_c[sel]).max()))
+        score = scorer.total(s_m, s_c).double()
         score = torch.where(covered, score, -math.inf)
         # scored hypotheses first (by score), then the unscored ones by their bound
         key = torch.where(torch.isnan(score), bound.double() - 1e6, score)
@@ -332,35 +648,31 @@ class PoseEstimator:
             n_sampled=cands.n_sampled,
             n_pruned=cands.n_pruned,
             n_survived=cands.n_survived,
+            n_prior=len(priors),
         )
         timer.lap("scoring")
         if not np.isfinite(hyps.score[0]):
             return self._fail("no pose hypothesis projects into the crop", timer, hyps)
-        R, t = hyps.R_cam_obj[0].copy(), hyps.t_cam_obj[0].copy()
-        initial = Pose(R, t)
+        initial = hyps.pose(0)
 
-        # -- refinement
+        # -- refinement: top distinct hypotheses, the best after refinement polished
+        R, t = hyps.R_cam_obj[0].copy(), hyps.t_cam_obj[0].copy()
         refined = False
         ll = None
+        chosen = 0
+        cand_out: list[tuple[int, Pose, float]] = []
         if cfg.refine and cfg.refine_max_iter > 0:
-            out = refine_pose(
-                R, t, queries, points, normals, keys, obs.K_crop, diameter,
-                cfg.refine_max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride,
-                cfg.refine_max_points, cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys,
-            )  # fmt: skip
-            if out is not None and np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1])):
-                R, t, ll0, ll1 = out
-                ll = (ll0, ll1)
-                refined = True
+            R, t, ll, refined, chosen, cand_out = self._refine(pc, hyps, scorer)
         timer.lap("refine")
 
         # -- depth
         depth_adjusted = False
+        obs = pc.obs
         if obs.depth is not None and cfg.depth_adjust:
             depth = self._tensor(obs.depth)
             t_new = adjust_depth(
-                R, t, depth, torch.sigmoid(mask), queries.norm(dim=2), points, normals,
-                obs.K_crop, cfg.depth_keep, cfg.depth_iterations,
+                R, t, depth, torch.sigmoid(pc.mask), pc.queries.norm(dim=2), pc.points,
+                pc.normals, obs.K_crop, cfg.depth_keep, cfg.depth_iterations,
             )  # fmt: skip
             if t_new is not None and np.all(np.isfinite(t_new)):
                 t = t_new
@@ -378,26 +690,78 @@ class PoseEstimator:
             initial_pose=initial,
             depth_adjusted=depth_adjusted,
             refine_log_likelihood=ll,
+            refined_from=chosen,
+            candidates=tuple(cand_out),
         )
 
-    def estimate_batch(
-        self,
-        observations: Sequence[CropObservation],
-        surfaces: Sequence[ObjectSurface],
-        generator: torch.Generator | None = None,
-    ) -> list[PoseEstimate]:
-        """Estimate poses for several crops (for example all detections of a frame).
+    def _refine(self, pc: _Prepared, hyps: PoseHypotheses, scorer: _Scorer):
+        """Refine the top distinct hypotheses, keep the best, polish it (see the config)."""
+        cfg = self.config
+        obs, queries = pc.obs, pc.queries
+        H, W = obs.height, obs.width
+        diameter = pc.surface.diameter
+        valid = None if obs.valid is None else self._tensor(obs.valid) > 0.5
+        # one denominator image for every refinement of this crop: around the mask region
+        full = torch.sigmoid(pc.mask) >= max(cfg.min_mask_prob, 1e-30)
+        ys, xs = full.nonzero(as_tuple=True)
+        margin = max(4, int(0.1 * max(H, W)))
+        if xs.numel() > 0:
+            box = (
+                max(0, int(xs.min()) - margin), max(0, int(ys.min()) - margin),
+                min(W - 1, int(xs.max()) + margin), min(H - 1, int(ys.max()) + margin),
+            )  # fmt: skip
+        else:
+            box = (0, 0, W - 1, H - 1)
+        image = refinement_image(
+            queries, pc.keys, box, cfg.refine_norm_keys, cfg.refine_norm_stride,
+            cfg.chunk_pixels, cfg.chunk_keys,
+        )  # fmt: skip
 
-        Args:
-            observations: one observation per crop.
-            surfaces: the object surface of each crop (same length).
-            generator: shared generator, consumed crop after crop in order.
+        def run(R, t, n_points):
+            out = refine_pose(
+                R, t, queries, pc.points, pc.normals, pc.keys, obs.K_crop, diameter,
+                cfg.refine_max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, n_points,
+                cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys, image=image, valid=valid,
+            )  # fmt: skip
+            if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
+                return None
+            return out
 
-        Returns:
-            One ``PoseEstimate`` per crop, in order.
-        """
-        if len(observations) != len(surfaces):
-            raise ShapeError(f"{len(observations)} observations but {len(surfaces)} surfaces")
-        if generator is None:
-            generator = torch.Generator().manual_seed(0)
-        return [self.estimate(o, s, generator) for o, s in zip(observations, surfaces)]
+        R, t = hyps.R_cam_obj[0].copy(), hyps.t_cam_obj[0].copy()
+        chosen, ll0 = 0, None
+        cand_out: list[tuple[int, Pose, float]] = []
+        if cfg.refine_top_k > 1:
+            top = distinct_top(
+                hyps, cfg.refine_top_k, cfg.distinct_angle_deg,
+                cfg.distinct_translation * diameter,
+            )  # fmt: skip
+            poses, lls, firsts = [], [], []
+            for i in top:
+                Ri, ti = hyps.R_cam_obj[i].copy(), hyps.t_cam_obj[i].copy()
+                ll_i, first = -math.inf, None
+                for _ in range(cfg.refine_explore_rounds):
+                    out = run(Ri, ti, cfg.refine_explore_points)
+                    if out is None:
+                        break
+                    Ri, ti, a, ll_i = out
+                    first = a if first is None else first
+                poses.append((Ri, ti))
+                lls.append(ll_i)
+                firsts.append(first)
+            if cfg.refine_select == "score":
+                vals = scorer.rescore(np.stack([p[0] for p in poses]),
+                                      np.stack([p[1] for p in poses]))  # fmt: skip
+            else:
+                vals = np.asarray(lls, dtype=np.float64)
+            cand_out = [(i, Pose(*p), float(v)) for i, p, v in zip(top, poses, vals)]
+            j = int(np.argmax(np.where(np.isfinite(vals), vals, -np.inf)))
+            chosen = top[j]
+            R, t = poses[j]
+            ll0 = firsts[j]
+        out = run(R, t, cfg.refine_max_points)
+        if out is None:
+            if ll0 is None:
+                return R, t, None, False, chosen, cand_out
+            return R, t, None, True, chosen, cand_out
+        R, t, a, b = out
+        return R, t, (a if ll0 is None else ll0, b), True, chosen, cand_out

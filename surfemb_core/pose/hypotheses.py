@@ -87,6 +87,8 @@ def make_hypotheses(
     side: int,
     diameter: float,
     cfg: EstimatorConfig,
+    span_side: float | None = None,
+    max_scored: int | None = None,
 ) -> Candidates:
     """P3P (fourth point disambiguates) and the three pruning rules of SPEC section 4.
 
@@ -95,12 +97,15 @@ def make_hypotheses(
         obj_pts: (N, 4, 3) float64 object points, mm.
         obj_normals: (N, 4, 3) float64 object normals.
         K: (3, 3) float64 downsampled intrinsics (tensor, same device).
-        side: downsampled crop side, pixels.
+        side: downsampled crop side, pixels (depth rule).
         diameter: object diameter, mm.
         cfg: estimator settings.
+        span_side: the length the span rule is relative to (default ``side``; the estimator
+            passes the extent of the sampled mask region when ``cfg.span_of_mask``).
+        max_scored: keep at most this many survivors (default ``cfg.max_scored``).
 
     Returns:
-        The survivors in draw order, at most ``cfg.max_scored``.
+        The survivors in draw order, at most ``max_scored``.
     """
     n = pix_xy.shape[0]
     pruned: dict[str, int] = {}
@@ -108,7 +113,8 @@ def make_hypotheses(
     d01 = (pix_xy[:, 0] - pix_xy[:, 1]).norm(dim=-1)
     d02 = (pix_xy[:, 0] - pix_xy[:, 2]).norm(dim=-1)
     d12 = (pix_xy[:, 1] - pix_xy[:, 2]).norm(dim=-1)
-    keep = torch.minimum(torch.minimum(d01, d02), d12) >= cfg.min_span * side
+    span_side = side if span_side is None else span_side
+    keep = torch.minimum(torch.minimum(d01, d02), d12) >= cfg.min_span * span_side
     pruned["span"] = int(n - keep.sum())
     pix_xy, obj_pts, obj_normals = pix_xy[keep], obj_pts[keep], obj_normals[keep]
     homog = torch.cat([pix_xy, torch.ones_like(pix_xy[..., :1])], dim=-1)
@@ -133,4 +139,5 @@ def make_hypotheses(
     else:
         pruned["facing"] = 0
     n_survived = int(R.shape[0])
-    return Candidates(R[: cfg.max_scored], t[: cfg.max_scored], n, pruned, n_survived)
+    cap = cfg.max_scored if max_scored is None else max_scored
+    return Candidates(R[:cap], t[:cap], n, pruned, n_survived)

@@ -149,11 +149,13 @@ def visible_points(
     h: int,
     w: int,
     tol: float,
+    valid: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Indices of the surface samples visible at a pose (point z-buffer at crop resolution).
 
-    A sample is visible when it faces the camera, projects into the image and lies within
-    ``tol`` mm of the nearest front-facing sample in its 3 x 3 pixel neighbourhood.
+    A sample is visible when it faces the camera, projects into the image (onto a pixel
+    where ``valid`` (H, W) bool is True, when given) and lies within ``tol`` mm of the
+    nearest front-facing sample in its 3 x 3 pixel neighbourhood.
 
     Returns:
         (n_vis,) long indices into ``points``.
@@ -177,6 +179,8 @@ def visible_points(
     inside = (c[:, 2] > 1e-6) & (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
     flat = (py.clamp(0, h - 1) * w + px.clamp(0, w - 1)).long()
     vis = inside & (c[:, 2] <= zmin[flat] + tol)
+    if valid is not None:
+        vis &= valid.reshape(-1)[flat]
     return sel[vis]
 
 
@@ -235,6 +239,39 @@ def denominator_image(
     return out
 
 
+def refinement_image(
+    queries: torch.Tensor,
+    keys: torch.Tensor,
+    box: tuple[int, int, int, int],
+    n_norm_keys: int,
+    norm_stride: int,
+    chunk_pixels: int,
+    chunk_keys: int,
+) -> torch.Tensor:
+    """The per-pixel data of the refinement objective: ``[q, -lse]`` of each 2 x 2 block.
+
+    Computed once per crop and shared by every refinement of that crop.
+
+    Args:
+        queries: (H, W, E) full-resolution queries.
+        keys: (M, E) all keys.
+        box: (x0, y0, x1, y1) inclusive pixel box where the denominators are computed
+            (see :func:`denominator_image`).
+        n_norm_keys, norm_stride, chunk_pixels, chunk_keys: see ``EstimatorConfig``.
+
+    Returns:
+        (H * W, 4, E + 1) float, blocks in the order 00, 10, 01, 11 (x, x+1, y, y+1).
+    """
+    h, w, _ = queries.shape
+    lse = denominator_image(queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys)
+    img = torch.cat([queries, -lse[..., None]], dim=-1)  # (H, W, E + 1)
+    img = torch.nn.functional.pad(img.permute(2, 0, 1), (0, 1, 0, 1), mode="replicate")
+    img = img.permute(1, 2, 0)
+    return torch.stack([img[:-1, :-1], img[:-1, 1:], img[1:, :-1], img[1:, 1:]], dim=2).reshape(
+        h * w, 4, -1
+    )
+
+
 def refine_pose(
     R0: np.ndarray,
     t0: np.ndarray,
@@ -253,6 +290,8 @@ def refine_pose(
     chunk_keys: int,
     method: str = "BFGS",
     precondition: bool = False,
+    image: torch.Tensor | None = None,
+    valid: torch.Tensor | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -267,13 +306,19 @@ def refine_pose(
         method: SciPy method (BFGS measured faster than L-BFGS-B here).
         precondition: seed BFGS's inverse Hessian with the inverse empirical Fisher (measured:
             no fewer iterations on oracle crops, so off by default).
+        image: optional precomputed :func:`refinement_image` (shared by the refinements of a
+            crop); by default it is computed around the visible points' projections.
+        valid: optional (H, W) bool; points projecting where it is False are left out.
+
+    The visible surface is selected at ``(R0, t0)``; calling this again from the result
+    re-selects it (``EstimatorConfig.refine_rounds``).
 
     Returns:
         (R, t, ll_before, ll_after) with the mean log-likelihoods in nats, or None when no
         surface point is visible at the initial pose.
     """
     h, w, _ = queries.shape
-    vis = visible_points(R0, t0, points, normals, K, h, w, tol=0.05 * diameter)
+    vis = visible_points(R0, t0, points, normals, K, h, w, 0.05 * diameter, valid)
     if vis.numel() < 3:
         return None
     if vis.numel() > max_points:
@@ -283,20 +328,17 @@ def refine_pose(
     z = cam[:, 2].clamp_min(1e-6)
     px = (K[0, 0] * cam[:, 0] + K[0, 1] * cam[:, 1]) / z + K[0, 2]
     py = K[1, 1] * cam[:, 1] / z + K[1, 2]
-    margin = max(4, int(0.1 * max(h, w)))
-    box = (
-        int(max(0, math.floor(float(px.min())) - margin)),
-        int(max(0, math.floor(float(py.min())) - margin)),
-        int(min(w - 1, math.ceil(float(px.max())) + margin)),
-        int(min(h - 1, math.ceil(float(py.max())) + margin)),
-    )
-    lse = denominator_image(queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys)
-    img = torch.cat([queries, -lse[..., None]], dim=-1)  # (H, W, E + 1)
-    img = torch.nn.functional.pad(img.permute(2, 0, 1), (0, 1, 0, 1), mode="replicate")
-    img = img.permute(1, 2, 0)
-    image = torch.stack([img[:-1, :-1], img[:-1, 1:], img[1:, :-1], img[1:, 1:]], dim=2).reshape(
-        h * w, 4, -1
-    )
+    if image is None:
+        margin = max(4, int(0.1 * max(h, w)))
+        box = (
+            int(max(0, math.floor(float(px.min())) - margin)),
+            int(max(0, math.floor(float(py.min())) - margin)),
+            int(min(w - 1, math.ceil(float(px.max())) + margin)),
+            int(min(h - 1, math.ceil(float(py.max())) + margin)),
+        )
+        image = refinement_image(
+            queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys
+        )
     centroid = cam.mean(dim=0)
     kv = keys[vis]
     prob = RefineProblem(

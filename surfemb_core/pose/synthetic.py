@@ -3,7 +3,13 @@
 Queries are a known key function of the rendered object coordinates (normalised random Fourier
 features), scaled, plus noise; keys are the same function at the surface samples; mask logits
 come from the full silhouette; an optional band of rows plays an occluder (queries there are
-pure noise). The estimator should then recover the rendering pose.
+noise while the mask still says "object"). The estimator should then recover the rendering pose.
+
+Harder conditions (``make_oracle_crop`` keywords; ``benchmarks/estimator.py`` combines them):
+soft distributions (``query_scale`` 5, ``noise`` up to 1 = noise norm equal to the signal's),
+a strong-noise occluder (``band_noise``), small objects (``span``), truncation at the crop
+border (``truncate``), a noisy depth crop (``depth_noise``); objects with interior or
+overlapping parts (:func:`multipart_object`) and thin plates (:func:`plate_object`).
 """
 
 from __future__ import annotations
@@ -14,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.geometry.rotations import random_rotations
+from surfemb_core.objects.model import ObjectModel, make_object
 from surfemb_core.pose.types import CropObservation, ObjectSurface
 
 KeyFn = Callable[[np.ndarray], np.ndarray]
@@ -72,19 +80,6 @@ class OracleCrop:
     depth: np.ndarray
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def point_render(
     points: np.ndarray, normals: np.ndarray, K: np.ndarray, pose: Pose, res: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,6 +122,12 @@ def make_oracle_crop(
     band: float = 0.2,
     mask_logit: float = 6.0,
     rotation: np.ndarray | None = None,
+    band_noise: float | None = None,
+    span: float = 0.8 / 1.2,
+    truncate: float = 0.0,
+    depth_noise: float | None = None,
+    depth_dropout: float = 0.0,
+    pose: Pose | None = None,
 ) -> OracleCrop:
     """Render an object at a random pose into a crop and build oracle network outputs.
 
@@ -141,24 +142,51 @@ def make_oracle_crop(
             wrapper of ``Renderer.render_object``; default: point z-buffer of ``points``.
         res: crop side, pixels.
         query_scale: queries = ``query_scale * key_fn(coords) + noise``.
-        noise: per-dimension Gaussian noise std of the queries (relative to unit keys).
-        band: height fraction of a horizontal occluding band across the object (0 = none).
+        noise: per-dimension Gaussian noise std of the queries, relative: the std is
+            ``noise * query_scale / sqrt(E)``, so ``noise = 1`` gives a noise vector as long
+            as the signal (unit keys).
+        band: height fraction of a horizontal occluding band across the object (0 = none);
+            its queries are noise while the mask logits still say "object".
         mask_logit: magnitude of the mask logits (+ inside the silhouette, - outside).
         rotation: optional fixed rotation (3, 3) instead of a random one.
+        band_noise: per-dimension std of the band's queries (absolute); None keeps the
+            original weak occluder (std 1). ``query_scale / sqrt(E)`` makes it as strong as
+            the signal (confident, wrong correspondences under a confident mask).
+        span: the object's diameter spans about ``span x res`` pixels (default 0.67: a
+            detector box 1.2 x the object; 40 / 224 for a small object).
+        truncate: fraction (0..1) of the object's horizontal extent cut off at the crop's
+            right border: those columns are "outside the image" (mask logits say background,
+            queries are noise), the ground-truth pose is unchanged; ``obs.valid`` marks them
+            False (the crop code knows where the image ends).
+        depth_noise: when given, ``OracleCrop.obs`` carries a depth crop: the rendered depth
+            times ``1 + depth_noise * N(0, 1)`` per pixel (0 outside the silhouette).
+        depth_dropout: fraction of the object's depth pixels set invalid (0).
+        pose: optional fixed ground-truth pose instead of a random one (tracking sequences).
 
     Returns:
         An ``OracleCrop``.
     """
-    R = random_rotation(rng) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    if rotation is None and pose is None:
+        R = random_rotations(1, rng)[0]
+    elif pose is not None:
+        R = np.asarray(pose.R_cam_obj, dtype=np.float64)
+    else:
+        R = np.asarray(rotation, dtype=np.float64)
     z = rng.uniform(400.0, 900.0)
-    f = 0.8 * res / 1.2 * z / diameter  # object spans about 0.8 of the detector box
+    f = span * res * z / diameter  # the diameter spans about span x res pixels
     c = (res - 1) / 2.0
     K = np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
     off = rng.uniform(-0.05, 0.05, size=2) * res
     center_cam = np.array([off[0] * z / f, off[1] * z / f, z])
     centroid = points.mean(axis=0)
-    t = center_cam - R @ centroid
-    pose = Pose(R, t)
+    if pose is None:
+        pose = Pose(R, center_cam - R @ centroid)
+    else:  # keep the crop centred on the given pose (as a detector box would be)
+        zc = float((pose.R_cam_obj @ centroid + pose.t_cam_obj)[2])
+        f = span * res * zc / diameter
+        cc = pose.R_cam_obj @ centroid + pose.t_cam_obj
+        K = np.array([[f, 0.0, c - f * cc[0] / cc[2]], [0.0, f, c - f * cc[1] / cc[2]],
+                      [0.0, 0.0, 1.0]])  # fmt: skip
     if render is None:
         img, mask, depth = point_render(points, normals, K, pose, res)
         coords = np.zeros((res, res, 3), dtype=np.float32)
@@ -175,10 +203,70 @@ def make_oracle_crop(
         ys = np.nonzero(mask.any(axis=1))[0]
         hgt = max(1, int(band * (ys[-1] - ys[0] + 1)))
         y0 = int(rng.integers(ys[0], max(ys[0] + 1, ys[-1] - hgt + 1)))
-        queries[y0 : y0 + hgt] = rng.normal(0.0, 1.0, size=(hgt, res, e)).astype(np.float32)
+        std = 1.0 if band_noise is None else band_noise
+        queries[y0 : y0 + hgt] = rng.normal(0.0, std, size=(hgt, res, e)).astype(np.float32)
     mask_logits = np.where(mask, mask_logit, -mask_logit).astype(np.float32)
-    obs = CropObservation(mask_logits=mask_logits, queries=queries, K_crop=K, depth=None)
-    return OracleCrop(obs=obs, pose=pose, mask=mask, depth=depth.astype(np.float32))
+    if truncate > 0 and mask.any():
+        xs = np.nonzero(mask.any(axis=0))[0]
+        x_cut = int(round(xs[-1] + 1 - truncate * (xs[-1] - xs[0] + 1)))
+        x_cut = min(max(x_cut, 1), res)
+        queries[:, x_cut:] = rng.normal(
+            0.0, noise * query_scale / np.sqrt(e), size=(res, res - x_cut, e)
+        ).astype(np.float32)
+        mask_logits[:, x_cut:] = -mask_logit
+    depth = depth.astype(np.float32)
+    valid = None
+    if truncate > 0 and mask.any():
+        valid = np.ones((res, res), dtype=bool)
+        valid[:, x_cut:] = False
+    obs_depth = None
+    if depth_noise is not None:
+        obs_depth = depth * (1.0 + depth_noise * rng.standard_normal(depth.shape)).astype(
+            np.float32
+        )
+        obs_depth[~mask] = 0.0
+        if depth_dropout > 0:
+            obs_depth[rng.random(depth.shape) < depth_dropout] = 0.0
+        if truncate > 0 and mask.any():
+            obs_depth[:, x_cut:] = 0.0
+    obs = CropObservation(mask_logits, queries, K, depth=obs_depth, valid=valid)
+    return OracleCrop(obs=obs, pose=pose, mask=mask, depth=depth)
+
+
+def multipart_object(obj_id: int = 101) -> ObjectModel:
+    """A mesh of overlapping primitives (box, cylinder, sphere) that are not merged.
+
+    Each primitive keeps its faces inside the others, so surface samples include interior
+    points that are never visible (as in meshes built by concatenating parts).
+
+    Returns:
+        An ``ObjectModel`` in millimetres (diameter about 150 mm).
+    """
+    import trimesh
+
+    box = trimesh.creation.box(extents=(90.0, 60.0, 50.0))
+    cyl = trimesh.creation.cylinder(radius=18.0, height=110.0, sections=48)
+    cyl.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    cyl.apply_translation((20.0, 10.0, 20.0))
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=28.0)
+    sph.apply_translation((-35.0, -20.0, 25.0))
+    mesh = trimesh.util.concatenate([box, cyl, sph])
+    return make_object(mesh, obj_id, name="multipart")
+
+
+def plate_object(obj_id: int = 102, thickness: float = 4.0) -> ObjectModel:
+    """A thin flat plate 120 x 80 x ``thickness`` mm with a notch (no symmetry).
+
+    Returns:
+        An ``ObjectModel`` in millimetres.
+    """
+    import trimesh
+
+    plate = trimesh.creation.box(extents=(120.0, 80.0, thickness))
+    tab = trimesh.creation.box(extents=(30.0, 20.0, thickness))
+    tab.apply_translation((45.0, 45.0, 0.0))
+    mesh = trimesh.util.concatenate([plate, tab])
+    return make_object(mesh, obj_id, name="plate")
 
 
 def oracle_surface(

@@ -80,6 +80,10 @@ class CropObservation:
         queries: (H, W, E) float, query embedding per crop pixel.
         K_crop: (3, 3) float64 crop intrinsics (OpenCV, pixel centres at integers).
         depth: optional (H, W) float depth crop, millimetres, 0 where invalid.
+        valid: optional (H, W) bool, False where the crop lies outside the camera image
+            (truncation at the image border): those pixels count neither as object nor as
+            background in the mask score, are never sampled, and surface points projecting
+            there are left out of refinement. None: every pixel is valid.
 
     Non-finite mask logits or queries are not an error here: the estimator returns a
     ``PoseEstimate`` with ``failure`` set. A bad ``K_crop`` raises ``IntrinsicsError``.
@@ -89,6 +93,7 @@ class CropObservation:
     queries: ArrayLike
     K_crop: np.ndarray
     depth: ArrayLike | None = None
+    valid: ArrayLike | None = None
 
     def __post_init__(self) -> None:
         m = _as_tensor(self.mask_logits, "mask_logits")
@@ -106,6 +111,13 @@ class CropObservation:
                 raise ShapeError(
                     f"CropObservation.depth must be (H, W) = {tuple(m.shape)}, "
                     f"got {tuple(d.shape)}"
+                )
+        if self.valid is not None:
+            v = _as_tensor(self.valid, "valid")
+            if tuple(v.shape) != tuple(m.shape):
+                raise ShapeError(
+                    f"CropObservation.valid must be (H, W) = {tuple(m.shape)}, "
+                    f"got {tuple(v.shape)}"
                 )
         object.__setattr__(self, "K_crop", check_K(self.K_crop, "K_crop"))
 
@@ -135,6 +147,7 @@ class PoseHypotheses:
         n_pruned: dict rule -> hypotheses removed by it (``span``, ``p3p``, ``depth``,
             ``facing``), in that order of application.
         n_survived: hypotheses left after pruning (before the ``max_scored`` cut).
+        n_prior: how many of the hypotheses are prior poses (warm start; not pruned).
     """
 
     R_cam_obj: np.ndarray
@@ -145,6 +158,7 @@ class PoseHypotheses:
     n_sampled: int = 0
     n_pruned: dict[str, int] = field(default_factory=dict)
     n_survived: int = 0
+    n_prior: int = 0
 
     def __len__(self) -> int:
         return int(self.score.shape[0])
@@ -185,6 +199,10 @@ class PoseEstimate:
         refine_log_likelihood: (before, after) refinement objective, mean nats per point.
         cpu_timings: process CPU seconds per stage (all threads; less disturbed by a loaded
             machine than ``timings``).
+        refined_from: index into ``hypotheses`` of the hypothesis the final pose was refined
+            from (0 unless another of the top distinct hypotheses won after refinement).
+        candidates: the refined candidates (one per distinct top hypothesis), each as
+            ``(hypothesis index, refined Pose, selection value)``, in hypothesis order.
     """
 
     pose: Pose | None
@@ -197,6 +215,8 @@ class PoseEstimate:
     depth_adjusted: bool = False
     refine_log_likelihood: tuple[float, float] | None = None
     cpu_timings: dict[str, float] = field(default_factory=dict)
+    refined_from: int = 0
+    candidates: tuple[tuple[int, Pose, float], ...] = ()
 
     @property
     def ok(self) -> bool:

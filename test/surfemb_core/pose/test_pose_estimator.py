@@ -1,5 +1,6 @@
 """PoseEstimator on synthetic oracle crops (known pose, known key function; no network)."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from surfemb_core.pose import (
     downsample_intrinsics,
 )
 from surfemb_core.pose.depth import adjust_depth
+from surfemb_core.pose.estimator import crop_generators
 from surfemb_core.pose.scoring import zbuffer, zbuffer_indices
 from surfemb_core.pose.synthetic import (
     axial_key_fn,
@@ -194,16 +196,71 @@ def test_scores_are_consistent_and_sorted(mug):
 
 
 def test_estimate_batch_matches_sequential(mug):
+    """Batched normalisers and worker threads leave every crop's result bit-identical."""
     rng = np.random.default_rng(6)
-    crops = [mug.crop(rng) for _ in range(2)]
-    est = PoseEstimator(EstimatorConfig(n_samples=500, max_scored=100, refine_max_iter=5))
-    g = torch.Generator().manual_seed(3)
-    seq = [est.estimate(c.obs, mug.surface, g) for c in crops]
-    bat = est.estimate_batch([c.obs for c in crops], [mug.surface] * 2,
-                             torch.Generator().manual_seed(3))  # fmt: skip
-    for a, b in zip(seq, bat):
-        np.testing.assert_array_equal(a.hypotheses.t_cam_obj, b.hypotheses.t_cam_obj)
-        np.testing.assert_allclose(a.pose.t_cam_obj, b.pose.t_cam_obj)
+    crops = [mug.crop(rng) for _ in range(3)]
+    cfg = EstimatorConfig(n_samples=500, max_scored=100, refine_max_iter=5, refine_top_k=2)
+    est = PoseEstimator(cfg)
+    gens = crop_generators(torch.Generator().manual_seed(3), 3)
+    seq = [est.estimate(c.obs, mug.surface, g) for c, g in zip(crops, gens)]
+    for workers in (1, 2):
+        bat = PoseEstimator(dataclasses.replace(cfg, batch_workers=workers)).estimate_batch(
+            [c.obs for c in crops], [mug.surface] * 3, torch.Generator().manual_seed(3)
+        )
+        for a, b in zip(seq, bat):
+            np.testing.assert_array_equal(a.hypotheses.t_cam_obj, b.hypotheses.t_cam_obj)
+            np.testing.assert_array_equal(a.hypotheses.score, b.hypotheses.score)
+            np.testing.assert_array_equal(a.pose.R_cam_obj, b.pose.R_cam_obj)
+            np.testing.assert_array_equal(a.pose.t_cam_obj, b.pose.t_cam_obj)
+
+
+def test_warm_start_is_cheaper_at_equal_accuracy(mug):
+    """Tracking: the previous pose as prior needs far fewer hypotheses for the same result."""
+    from surfemb_core.geometry.rotations import axis_angle_to_matrix
+
+    rng = np.random.default_rng(12)
+    first = mug.crop(rng)
+    cold_cfg = EstimatorConfig(n_samples=3_000, max_scored=300, refine_top_k=1)
+    cold, warm = PoseEstimator(cold_cfg), PoseEstimator(
+        dataclasses.replace(cold_cfg, prior_n_samples=200, prior_max_scored=20)
+    )
+    gt = first.pose
+    ok_cold = ok_warm = 0
+    t_cold, t_warm = [], []
+    prev = None
+    for i in range(4):
+        # the object moves a little between frames (3 degrees, 5 mm)
+        dR = axis_angle_to_matrix(rng.normal(size=3) * np.radians(3.0) / np.sqrt(3))
+        gt = Pose(dR @ gt.R_cam_obj, gt.t_cam_obj + rng.normal(size=3) * 5.0 / np.sqrt(3))
+        c = mug.crop(rng, pose=gt)
+        rc = cold.estimate(c.obs, mug.surface, torch.Generator().manual_seed(i))
+        rw = warm.estimate(c.obs, mug.surface, torch.Generator().manual_seed(i),
+                           prior=prev if prev is not None else rc.pose)  # fmt: skip
+        prev = rw.pose
+        assert rw.hypotheses.n_prior == 1 and rw.hypotheses.n_sampled <= 200
+        ok_cold += _mssd(rc.pose, c.pose, mug.verts) < 0.1 * mug.obj.diameter
+        ok_warm += _mssd(rw.pose, c.pose, mug.verts) < 0.1 * mug.obj.diameter
+        t_cold.append(rc.cpu_timings["total"] - rc.cpu_timings["refine"])
+        t_warm.append(rw.cpu_timings["total"] - rw.cpu_timings["refine"])
+    assert ok_warm >= ok_cold >= 3
+    assert np.median(t_warm) < 0.6 * np.median(t_cold)
+
+
+def test_top_k_refinement_records_candidates(mug):
+    c = mug.crop(np.random.default_rng(13))
+    cfg = EstimatorConfig(n_samples=1_000, max_scored=200, refine_top_k=3, refine_max_iter=10)
+    r = PoseEstimator(cfg).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
+    assert 1 <= len(r.candidates) <= 3
+    idx = [i for i, _, _ in r.candidates]
+    assert idx[0] == 0 and idx == sorted(idx) and r.refined_from in idx
+    vals = [v for _, _, v in r.candidates]
+    assert vals[idx.index(r.refined_from)] == max(vals)
+
+
+def test_prior_type_is_checked(mug):
+    c = mug.crop(np.random.default_rng(14))
+    with pytest.raises(ShapeError):
+        PoseEstimator(FAST).estimate(c.obs, mug.surface, None, prior=[np.eye(4)])
 
 
 def test_no_pose_outcomes(mug):
