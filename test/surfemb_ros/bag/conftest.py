@@ -43,3 +43,48 @@ def tiny_bag(tiny_scenes, tmp_path_factory):
     out = tmp_path_factory.mktemp("bag") / "scenes"
     bop_to_bag(FromBopConfig(dataset=root, split=split, out=out, depth=True, rate_hz=10.0))
     return out
+
+
+#: cheap node parameters for replay tests (the estimator's work is tiny; no uncertainty)
+FAST_PARAMS = {"estimator.n_samples": 300, "estimator.max_scored": 50,
+               "estimator.refine": False, "top_k": 0, "covariance": False, "crop_res": 64,
+               "use_depth": False, "n_surface_samples": 500}
+
+
+class OracleFactory:
+    """``PipelineParams -> FramePipeline`` with the oracle query model (the pipeline's test
+    seam) whose true poses are the BOP ground truth of the frame's colour image (looked up
+    by the image's bytes, so the same frame gets the same truth in every path)."""
+
+    def __init__(self, root, split):
+        import hashlib
+
+        from surfemb_core.bop.dataset import BopSplit
+
+        self.split = BopSplit(root, split)
+        self.truth = {}
+        for k in self.split.images():
+            per = {}
+            for g in self.split.gt(*k):
+                per.setdefault(g.obj_id, []).append(g.pose)
+            self.truth[hashlib.sha1(self.split.rgb(*k).tobytes()).hexdigest()] = per
+
+    def lookup(self, frame):
+        import hashlib
+
+        return self.truth.get(hashlib.sha1(frame.rgb.tobytes()).hexdigest(), {})
+
+    def __call__(self, params):
+        from surfemb_core.pipeline import oracle_pipeline
+
+        return oracle_pipeline(params, truth=self.lookup, n_surface_samples=500)
+
+
+@pytest.fixture(scope="session")
+def oracle_factory(tiny_scenes):
+    return OracleFactory(*tiny_scenes)
+
+
+@pytest.fixture
+def fast_params():
+    return dict(FAST_PARAMS)
