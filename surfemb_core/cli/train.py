@@ -65,6 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="one decoder for all objects instead of one per object")
     m.add_argument("--backbone-weights", metavar="PATH",
                    help="local torchvision resnet18 ImageNet state dict (width 1.0 only)")
+    m.add_argument("--init-checkpoint", metavar="PATH",
+                   help="start from this project checkpoint's weights (fine-tuning; same "
+                   "width, objects and embedding size); the optimizer starts fresh")
 
     t = p.add_argument_group("training")
     t.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory")
@@ -79,6 +82,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="use the paper's query learning rate 3e-4")
     t.add_argument("--lr-key", type=float, default=3e-5, help="key model lr (default 3e-5)")
     t.add_argument("--warmup", type=int, default=2000, help="linear warm-up steps (2000)")
+    t.add_argument("--lr-schedule", choices=("constant", "cosine", "onecycle"),
+                   default="constant", help="after the warm-up: constant (the authors'), "
+                   "cosine decay, or one-cycle (warm-up from --min-lr-factor, cosine decay)")
+    t.add_argument("--schedule-steps", type=int, metavar="N",
+                   help="step at which the cosine decay ends (default --steps)")
+    t.add_argument("--min-lr-factor", type=float, default=0.0,
+                   help="learning-rate factor at the end of the decay (default 0)")
+    t.add_argument("--share-negatives", action="store_true",
+                   help="one negative set per object and batch (cheaper keys and loss; "
+                   "combine with a smaller --n-pos, e.g. 256)")
+    t.add_argument("--time-clock", choices=("wall", "process"), default="wall",
+                   help="what --max-time measures: training wall time, or this process' CPU "
+                   "time (workers not counted: use --workers 0 to budget the data too)")
+    t.add_argument("--prefetch", type=int, default=2,
+                   help="batches each DataLoader worker renders ahead (default 2)")
+    t.add_argument("--amp-dtype", choices=("float16", "bfloat16"), default="float16",
+                   help="autocast dtype on CUDA (float16 with a loss scaler, or bfloat16)")
+    t.add_argument("--cpu-bf16", action="store_true",
+                   help="bfloat16 autocast of the query model on the CPU")
+    t.add_argument("--channels-last", action="store_true",
+                   help="channels-last memory format for the query model")
     t.add_argument("--key-noise", type=float, default=1e-3,
                    help="noise on normalised coordinates before the key model (1e-3)")
     t.add_argument("--workers", type=int, default=2, help="DataLoader workers per process")
@@ -119,7 +143,8 @@ def _run_config(args) -> dict:
             "val_samples", "res", "n_pos", "n_neg", "no_augment", "min_visib_fract",
             "min_px_visib", "principal_point_shift", "emb_dim", "width", "single_decoder",
             "backbone_weights", "steps", "max_time", "batch", "lr_query", "lr_key", "warmup",
-            "key_noise", "ckpt_every", "val_every", "seed")
+            "key_noise", "ckpt_every", "val_every", "seed", "init_checkpoint", "lr_schedule",
+            "schedule_steps", "min_lr_factor", "share_negatives", "time_clock", "paper_lr")
     return {k: getattr(args, k) for k in keys}
 
 
@@ -184,6 +209,10 @@ def run(args: argparse.Namespace) -> int:
         model = SurfEmbModel(obj_ids, emb_dim=args.emb_dim, width=args.width,
                              separate_decoders=not args.single_decoder,
                              backbone_weights=args.backbone_weights)
+        if args.init_checkpoint:
+            from surfemb_core.train.trainer import load_initial_weights
+
+            load_initial_weights(model, args.init_checkpoint, objects)
         cfg = TrainConfig(
             steps=args.steps, batch_size=args.batch,
             lr_query=3e-4 if args.paper_lr else args.lr_query, lr_key=args.lr_key,
@@ -191,7 +220,11 @@ def run(args: argparse.Namespace) -> int:
             val_every=args.val_every, val_samples=args.val_samples, log_every=args.log_every,
             workers=args.workers, amp=not args.no_amp, seed=args.seed,
             keep_checkpoints=args.keep, export_dtype=args.export_dtype,
-            max_time_s=args.max_time)
+            max_time_s=args.max_time, time_clock=args.time_clock,
+            lr_schedule=args.lr_schedule, schedule_steps=args.schedule_steps,
+            min_lr_factor=args.min_lr_factor, share_negatives=args.share_negatives,
+            prefetch=args.prefetch, amp_dtype=args.amp_dtype, cpu_bf16=args.cpu_bf16,
+            channels_last=args.channels_last)
         run_cfg = json_safe(_run_config(args))
         if ctx.is_main and args.resume and (out / "config.json").is_file():
             try:
@@ -204,7 +237,8 @@ def run(args: argparse.Namespace) -> int:
                 log.warning("resuming with changed settings (old, new): %s", diff)
         spec = {"data": [str(d) for d in args.data], "split": args.split, "res": args.res,
                 "n_pos": args.n_pos, "n_neg": args.n_neg, "augment": not args.no_augment,
-                "val_scenes": args.val_scenes, "val_fraction": args.val_fraction}
+                "val_scenes": args.val_scenes, "val_fraction": args.val_fraction,
+                "init_checkpoint": args.init_checkpoint}
         trainer = Trainer(model, objects, train_set, val_set, cfg, out, ctx,
                           resume=args.resume, progress=not args.no_progress,
                           training_spec=spec, run_config=run_cfg)

@@ -19,8 +19,15 @@ continues with the same batches it would have seen (no RNG state needs saving).
 
 Learning rates: Adam with two parameter groups, the query model (``lr_query``, 1e-4 as the
 authors' code; the paper says 3e-4) and the key models (``lr_key``, 3e-5), both scaled by a linear
-warm-up over the first ``warmup_steps`` steps. ``batch_size`` is the global batch: each of the
-``world_size`` processes takes ``batch_size / world_size`` crops per step.
+warm-up over the first ``warmup_steps`` steps, then constant (the authors' schedule) or a cosine
+/ one-cycle decay (``lr_schedule``, ``train/schedule.py``). ``batch_size`` is the global batch:
+each of the ``world_size`` processes takes ``batch_size / world_size`` crops per step.
+
+Cheaper steps (all off by default, which keeps the authors' recipe): ``share_negatives`` gives
+every crop of an object in a batch the same negatives (those of the object's first crop in the
+batch), so the key model runs on ``n_objs_in_batch x n_neg`` negative points instead of
+``B x n_neg``; combined with fewer positives per crop (``CropConfig.n_pos``) the keys and the loss
+cost a fraction of the authors' (each pixel still sees ``n_neg`` negatives).
 """
 
 from __future__ import annotations
@@ -50,7 +57,13 @@ from surfemb_core.train.schedule import set_learning_rates
 log = logging.getLogger(__name__)
 
 LOG_FIELDS = ("step", "time_s", "epoch", "train_loss", "train_loss_emb", "train_loss_mask",
-              "val_loss", "val_loss_emb", "val_loss_mask", "lr_query", "lr_key", "steps_per_s")
+              "val_loss", "val_loss_emb", "val_loss_mask", "lr_query", "lr_key", "steps_per_s",
+              "cpu_s")
+
+#: clocks that ``TrainConfig.max_time_s`` can be measured with
+TIME_CLOCKS = ("wall", "process")
+#: mixed-precision dtypes
+AMP_DTYPES = ("float16", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -74,6 +87,21 @@ class TrainConfig:
         keep_checkpoints: how many step checkpoints to keep (older ones are deleted).
         export_dtype: dtype of model.pt ("float32" or "float16", which halves the file).
         max_time_s: stop (with a checkpoint) once this much training time has elapsed, seconds.
+        time_clock: what ``max_time_s`` measures: ``"wall"`` (training wall time, validation and
+            checkpoints excluded) or ``"process"`` (this process' CPU time over all its threads,
+            same exclusions; DataLoader workers are other processes and not counted, so use
+            ``workers=0`` to budget the data too). CPU time does not grow while a loaded
+            machine keeps the process waiting, so budgets compare fairly across loads.
+        lr_schedule: ``"constant"`` (warm-up then constant, the authors'), ``"cosine"`` or
+            ``"onecycle"`` (``train/schedule.py``).
+        schedule_steps: end of the cosine decay, steps (None: ``steps``).
+        min_lr_factor: learning-rate factor at the end of the decay, in [0, 1].
+        share_negatives: one negative set per object and batch (module docstring).
+        prefetch: batches each DataLoader worker renders ahead (``prefetch_factor``).
+        amp_dtype: autocast dtype on CUDA: ``"float16"`` (with a GradScaler) or ``"bfloat16"``
+            (no scaler needed).
+        cpu_bf16: bfloat16 autocast of the query model on the CPU too (off by default).
+        channels_last: run the query model in the channels-last memory format.
     """
 
     steps: int = 10_000
@@ -92,6 +120,15 @@ class TrainConfig:
     keep_checkpoints: int = 2
     export_dtype: str = "float32"
     max_time_s: float | None = None
+    time_clock: str = "wall"
+    lr_schedule: str = "constant"
+    schedule_steps: int | None = None
+    min_lr_factor: float = 0.0
+    share_negatives: bool = False
+    prefetch: int = 2
+    amp_dtype: str = "float16"
+    cpu_bf16: bool = False
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
         positive = ("steps", "batch_size", "ckpt_every", "log_every", "keep_checkpoints")
@@ -114,6 +151,22 @@ class TrainConfig:
                 f"export_dtype must be float32 or float16, got {self.export_dtype!r}")
         if self.max_time_s is not None and not self.max_time_s > 0:
             raise ConfigError(f"max_time_s must be > 0 seconds, got {self.max_time_s!r}")
+        if self.time_clock not in TIME_CLOCKS:
+            raise ConfigError(f"time_clock must be one of {TIME_CLOCKS}, got "
+                              f"{self.time_clock!r}")
+        if self.amp_dtype not in AMP_DTYPES:
+            raise ConfigError(f"amp_dtype must be one of {AMP_DTYPES}, got {self.amp_dtype!r}")
+        if int(self.prefetch) != self.prefetch or self.prefetch < 1:
+            raise ConfigError(f"prefetch must be a positive integer, got {self.prefetch!r}")
+        from surfemb_core.train.schedule import lr_factor
+
+        # validates the schedule name, min_lr_factor and the decay length at construction
+        lr_factor(0, self.warmup_steps, self.lr_schedule, self.decay_steps, self.min_lr_factor)
+
+    @property
+    def decay_steps(self) -> int:
+        """Step at which a cosine / one-cycle schedule reaches ``min_lr_factor``."""
+        return int(self.schedule_steps if self.schedule_steps is not None else self.steps)
 
 
 @dataclass(frozen=True)
@@ -127,6 +180,8 @@ class TrainResult:
         checkpoint: the last checkpoint written (None on ranks other than 0).
         weights_sha256: sha256 of this rank's final state dict (identical on every rank).
         elapsed_s: training time, seconds (over all resumes).
+        history: the log rows written by this run.
+        elapsed_cpu_s: this process' CPU time spent training, seconds (over all resumes).
     """
 
     step: int
@@ -136,33 +191,82 @@ class TrainResult:
     weights_sha256: str
     elapsed_s: float
     history: list[dict] = field(default_factory=list)
+    elapsed_cpu_s: float = 0.0
+
+
+def shared_negative_rows(obj_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which crop's negatives each crop uses when negatives are shared per object.
+
+    Args:
+        obj_idx: (B,) long object indices of the batch's crops.
+
+    Returns:
+        (first (U,) long: the first crop of each distinct object, in order of appearance;
+        inverse (B,) long: for each crop, the position of its object in ``first``).
+    """
+    idx = obj_idx.reshape(-1).tolist()
+    first: list[int] = []
+    pos: dict[int, int] = {}
+    inverse = []
+    for b, o in enumerate(idx):
+        if o not in pos:
+            pos[o] = len(first)
+            first.append(b)
+        inverse.append(pos[o])
+    dev = obj_idx.device
+    return (torch.tensor(first, dtype=torch.long, device=dev),
+            torch.tensor(inverse, dtype=torch.long, device=dev))
 
 
 class _LossForward(nn.Module):
-    """Query forward under autocast, keys in float32, loss: one module for DDP to wrap."""
+    """Query forward under autocast, keys in float32, loss: one module for DDP to wrap.
 
-    def __init__(self, model: nn.Module):
+    Args:
+        model: the SurfEmbModel.
+        share_negatives: every crop of an object uses the negatives of the object's first crop
+            in the batch (keys computed once per object).
+        amp_dtype: autocast dtype of the query model when ``amp`` is passed to ``forward``.
+        channels_last: feed the query model channels-last images.
+    """
+
+    def __init__(self, model: nn.Module, share_negatives: bool = False,
+                 amp_dtype: torch.dtype = torch.float16, channels_last: bool = False):
         super().__init__()
         self.model = model
+        self.share_negatives = bool(share_negatives)
+        self.amp_dtype = amp_dtype
+        self.channels_last = bool(channels_last)
 
     def forward(self, images: torch.Tensor, obj_idx: torch.Tensor, mask: torch.Tensor,
                 pos_yx: torch.Tensor, pos_coords: torch.Tensor, neg_coords: torch.Tensor,
                 amp: bool) -> torch.Tensor:
         dev = images.device.type
-        with torch.autocast(device_type=dev, dtype=torch.float16, enabled=amp):
+        if self.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(device_type=dev, dtype=self.amp_dtype, enabled=amp):
             mask_logits, queries = self.model.query(images, obj_idx)  # (B,H,W), (B,E,H,W)
         n_pos = pos_coords.shape[1]
         with torch.autocast(device_type=dev, enabled=False):
             # Sine layers at 30 x: keep the key models in float32 even under AMP.
-            coords = torch.cat([pos_coords, neg_coords], dim=1).float()  # (B, P + N, 3)
-            keys = self.model.batch_keys(obj_idx, coords)  # (B, P + N, E)
+            if self.share_negatives:
+                first, inverse = shared_negative_rows(obj_idx)
+                k_pos = self.model.batch_keys(obj_idx, pos_coords.float())  # (B, P, E)
+                k_neg_u = self.model.batch_keys(obj_idx[first],
+                                                neg_coords[first].float())  # (U, N, E)
+                k_neg = k_neg_u[inverse]  # (B, N, E)
+            else:
+                coords = torch.cat([pos_coords, neg_coords], dim=1).float()  # (B, P + N, 3)
+                keys = self.model.batch_keys(obj_idx, coords)  # (B, P + N, E)
+                k_pos, k_neg = keys[:, :n_pos], keys[:, n_pos:]
             terms = surfemb_loss(mask_logits.float(), queries.float(), mask, pos_yx,
-                                 keys[:, :n_pos], keys[:, n_pos:])
+                                 k_pos, k_neg)
         return torch.stack([terms.total, terms.embedding, terms.mask])
 
 
 def batch_loss(model: nn.Module, batch: TrainingBatch, key_noise: float,
-               generator: torch.Generator | None, amp: bool = False) -> LossTerms:
+               generator: torch.Generator | None, amp: bool = False,
+               share_negatives: bool = False,
+               amp_dtype: torch.dtype = torch.float16) -> LossTerms:
     """Loss of a batch with a plain (not DDP-wrapped) model, e.g. for validation.
 
     Args:
@@ -170,15 +274,49 @@ def batch_loss(model: nn.Module, batch: TrainingBatch, key_noise: float,
         batch: the batch, on the model's device.
         key_noise: std of the coordinate noise (normalised units).
         generator: generator of the noise, on the batch's device.
-        amp: float16 autocast for the query model (CUDA).
+        amp: autocast of the query model in ``amp_dtype``.
+        share_negatives: one negative set per object (see ``_LossForward``).
+        amp_dtype: autocast dtype.
     """
     from surfemb_core.models import normalize_crops
 
     images = normalize_crops(batch.images)
-    out = _LossForward(model)(images, batch.obj_idx, batch.mask, batch.pos_yx,
-                              add_key_noise(batch.pos_coords, key_noise, generator),
-                              add_key_noise(batch.neg_coords, key_noise, generator), amp)
+    out = _LossForward(model, share_negatives, amp_dtype)(
+        images, batch.obj_idx, batch.mask, batch.pos_yx,
+        add_key_noise(batch.pos_coords, key_noise, generator),
+        add_key_noise(batch.neg_coords, key_noise, generator), amp)
     return LossTerms(total=out[0], embedding=out[1], mask=out[2])
+
+
+def load_initial_weights(model: nn.Module, path: str | Path, objects: Mapping) -> dict:
+    """Start a run from a project checkpoint's weights (fine-tuning); the optimizer starts fresh.
+
+    The checkpoint's architecture and object ids must equal the model's. A ``--resume`` of the
+    run later reads its own checkpoints instead, so resume stays exact.
+
+    Args:
+        model: the SurfEmbModel to fill (same arch and object ids as the checkpoint).
+        path: a project checkpoint (``model.pt`` or a step checkpoint).
+        objects: ``{obj_id: ObjectModel}`` of the model's objects (mesh hashes are checked).
+
+    Returns:
+        The checkpoint's spec (what it was trained with).
+
+    Raises:
+        CheckpointError: the file is not a project checkpoint, or its model differs.
+    """
+    from surfemb_core.models.checkpoint import load_checkpoint
+
+    loaded = load_checkpoint(Path(path), dict(objects), exact_objects=True)
+    if loaded.model.arch != model.arch or list(loaded.model.obj_ids) != list(model.obj_ids):
+        raise CheckpointError(
+            f"{path}: its model ({loaded.model.arch}, ids {loaded.model.obj_ids}) differs from "
+            f"the configured one ({model.arch}, ids {model.obj_ids}); match --width, --emb-dim, "
+            "--single-decoder and the objects")
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                           for k, v in loaded.model.state_dict().items()}, strict=True)
+    log.info("initial weights from %s (step %s)", path, loaded.spec.get("step"))
+    return dict(loaded.spec)
 
 
 def state_dict_sha256(model: nn.Module) -> str:
@@ -241,15 +379,23 @@ class Trainer:
         self.training_spec = dict(training_spec or {})
         self.run_config = dict(run_config) if run_config is not None else None
         self.local_batch = config.batch_size // self.ctx.world_size
-        self.amp = bool(config.amp and self.ctx.device.type == "cuda")
+        cuda = self.ctx.device.type == "cuda"
+        self.amp = bool((config.amp and cuda) or (config.cpu_bf16 and not cuda))
+        self.amp_dtype = (torch.bfloat16 if (config.amp_dtype == "bfloat16" or not cuda)
+                          else torch.float16)
+        if config.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
         self.base_lrs = [config.lr_query, config.lr_key]
         self.optimizer = torch.optim.Adam([
             {"params": list(model.query_model.parameters()), "lr": config.lr_query},
             {"params": list(model.key_models.parameters()), "lr": config.lr_key},
         ])
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        # A loss scaler only for float16 (bfloat16 has float32's exponent range).
+        self.scaler = torch.amp.GradScaler(
+            "cuda", enabled=self.amp and cuda and self.amp_dtype == torch.float16)
         self.step = 0
         self.elapsed_s = 0.0
+        self.elapsed_cpu_s = 0.0
         self.history: list[dict] = []
         self._last_ckpt: Path | None = None
 
@@ -267,6 +413,7 @@ class Trainer:
         return {
             "step": int(self.step),
             "elapsed_s": float(self.elapsed_s),
+            "elapsed_cpu_s": float(self.elapsed_cpu_s),
             "optimizer": self.optimizer.state_dict(),
             "scaler": self.scaler.state_dict(),
             "seed": int(self.config.seed),
@@ -319,6 +466,12 @@ class Trainer:
             self.scaler.load_state_dict(trainer["scaler"])
         self.step = int(trainer["step"])
         self.elapsed_s = float(trainer.get("elapsed_s", 0.0))
+        self.elapsed_cpu_s = float(trainer.get("elapsed_cpu_s", 0.0))
+        if int(trainer.get("world_size", self.ctx.world_size)) != self.ctx.world_size:
+            log.warning("resuming a run of %d process(es) with %d: weights, optimizer and step "
+                        "carry over; the data stream is re-sharded, so the batches differ from "
+                        "those of an uninterrupted run", trainer["world_size"],
+                        self.ctx.world_size)
         if int(trainer.get("batch_size", self.config.batch_size)) != self.config.batch_size:
             log.warning("resuming with batch size %d, the checkpoint used %d",
                         self.config.batch_size, trainer["batch_size"])
@@ -388,7 +541,7 @@ class Trainer:
                           num_workers=w, collate_fn=collate_samples, drop_last=True,
                           pin_memory=self.ctx.device.type == "cuda",
                           persistent_workers=w > 0, worker_init_fn=_worker_init if w else None,
-                          prefetch_factor=2 if w else None,
+                          prefetch_factor=self.config.prefetch if w else None,
                           multiprocessing_context=self._mp_context() if w else None)
 
     def _val_loader(self) -> DataLoader | None:
@@ -414,7 +567,8 @@ class Trainer:
         sums, n = torch.zeros(3, dtype=torch.float64), 0
         for batch in loader:
             batch = batch.to(self.ctx.device)
-            t = batch_loss(self.model, batch, self.config.key_noise, g, self.amp)
+            t = batch_loss(self.model, batch, self.config.key_noise, g, self.amp,
+                           amp_dtype=self.amp_dtype)
             b = len(batch)
             sums += torch.stack([t.total, t.embedding, t.mask]).double().cpu() * b
             n += b
@@ -447,7 +601,8 @@ class Trainer:
                 self._truncate_log()
         barrier(ctx)
         self.model.train()
-        forward = _LossForward(self.model)
+        forward = _LossForward(self.model, cfg.share_negatives, self.amp_dtype,
+                               cfg.channels_last)
         if ctx.distributed:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -464,14 +619,15 @@ class Trainer:
             bar = tqdm(total=cfg.steps, initial=self.step, unit="step", dynamic_ncols=True)
         window = torch.zeros(3, dtype=torch.float64)
         window_n, window_t0 = 0, time.perf_counter()
-        t_prev = time.perf_counter()
+        t_prev, c_prev = time.perf_counter(), time.process_time()
         train_loss = val_loss = math.nan
         last_val = (math.nan,) * 3
         try:
             while self.step < cfg.steps:
                 batch = next(it).to(ctx.device, non_blocking=True)
                 lr_f = set_learning_rates(self.optimizer, self.base_lrs, self.step,
-                                          cfg.warmup_steps)
+                                          cfg.warmup_steps, cfg.lr_schedule, cfg.decay_steps,
+                                          cfg.min_lr_factor)
                 g = torch.Generator(device=ctx.device).manual_seed(
                     _step_seed(cfg.seed, self.step, ctx.rank))
                 images = normalize_crops(batch.images)
@@ -486,6 +642,9 @@ class Trainer:
                 now = time.perf_counter()
                 self.elapsed_s += now - t_prev
                 t_prev = now
+                c_now = time.process_time()
+                self.elapsed_cpu_s += c_now - c_prev
+                c_prev = c_now
                 window += out.detach().double().cpu()
                 window_n += 1
 
@@ -502,7 +661,8 @@ class Trainer:
                            "train_loss": f"{means[0]:.5f}", "train_loss_emb": f"{means[1]:.5f}",
                            "train_loss_mask": f"{means[2]:.5f}",
                            "lr_query": f"{cfg.lr_query * lr_f:.3e}",
-                           "lr_key": f"{cfg.lr_key * lr_f:.3e}", "steps_per_s": f"{sps:.4f}"}
+                           "lr_key": f"{cfg.lr_key * lr_f:.3e}", "steps_per_s": f"{sps:.4f}",
+                           "cpu_s": f"{self.elapsed_cpu_s:.1f}"}
                     if do_val and ctx.is_main:
                         last_val = self.validate()
                         val_loss = last_val[0]
@@ -517,7 +677,8 @@ class Trainer:
                                         steps_s=f"{sps:.3f}")
                     window.zero_()
                     window_n, window_t0 = 0, time.perf_counter()
-                    t_prev = time.perf_counter()  # validation time is not training time
+                    # validation time is not training time
+                    t_prev, c_prev = time.perf_counter(), time.process_time()
                 if bar is not None:
                     bar.update(1)
                 if self.step % cfg.ckpt_every == 0 or last or stop:
@@ -525,7 +686,7 @@ class Trainer:
                     if ctx.is_main:
                         self.save_checkpoint()
                     barrier(ctx)
-                    t_prev = time.perf_counter()
+                    t_prev, c_prev = time.perf_counter(), time.process_time()
                 if stop:
                     log.info("time limit of %.0f s reached at step %d", cfg.max_time_s,
                              self.step)
@@ -537,12 +698,14 @@ class Trainer:
         self._sync_buffers()
         return TrainResult(step=self.step, train_loss=train_loss, val_loss=val_loss,
                            checkpoint=self._last_ckpt, weights_sha256=state_dict_sha256(
-                               self.model), elapsed_s=self.elapsed_s, history=self.history)
+                               self.model), elapsed_s=self.elapsed_s, history=self.history,
+                           elapsed_cpu_s=self.elapsed_cpu_s)
 
     def _time_is_up(self) -> bool:
         if self.config.max_time_s is None:
             return False
-        up = torch.tensor([1.0 if self.elapsed_s >= self.config.max_time_s else 0.0])
+        used = self.elapsed_cpu_s if self.config.time_clock == "process" else self.elapsed_s
+        up = torch.tensor([1.0 if used >= self.config.max_time_s else 0.0])
         if self.ctx.distributed:
             up = all_reduce_mean(self.ctx, up)  # any rank past the limit -> all stop
         return bool(up.item() > 0)
