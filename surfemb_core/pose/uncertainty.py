@@ -54,10 +54,12 @@ offsets from the final pose, ``(t_i - t_hat, log(R_i R_hat^T))``, with the same 
 (the cap alone when there are fewer than two). The result is always finite, symmetric and
 positive definite.
 
-Weak points (see docs/python_api.md): the pixels are treated as independent observations,
-so for a smooth query image the Hessian covariance is optimistic (``inflation`` scales it);
-the visible set is fixed at the final pose; after an RGB-D depth adjustment the depth is set by
-the sensor, which the RGB likelihood does not know about.
+Weak points (see docs/python_api.md): the pixels are treated as independent observations
+and the covariance is local, so it is optimistic: on oracle crops with a correct pose the
+median ``e^T Sigma^-1 e`` was about 40 against 5.35 for a calibrated 6-D Gaussian (standard
+deviations about 2.7 x too small, mostly along the optical axis, where the error is a bias);
+``inflation`` scales the covariance. The visible set is fixed at the final pose; after an
+RGB-D depth adjustment the depth is set by the sensor, which the RGB likelihood ignores.
 """
 
 from __future__ import annotations

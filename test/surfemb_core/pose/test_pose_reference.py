@@ -12,9 +12,18 @@ plain loops over a 6 x 6 pixel x 50 point table:
   silhouette, so only the correspondence score identifies the rotation: correct scoring picks
   the right pose, the mask score alone does not.
 
-Mutations these tests were checked against (each makes at least one fail; see the report of
-issue 11): ``s_C`` forced to 0, the sign of the mask term in sampling flipped, uniform pixel
-weights in sampling.
+Mutation check (each mutation made in a copy of the tree, these four tests run, failures):
+
+* ``s_C`` forced to 0 (in ``scoring.corr_scores`` or where the estimator calls it):
+  ``test_scores_match_hand_computed_sums``, ``test_only_correct_scoring_picks_...``;
+* sign of the mask term in sampling flipped (``CorrespondenceSampler``'s pixel weights, or the
+  log-probabilities the estimator passes it): ``test_estimator_samples_...`` and
+  ``test_only_correct_scoring_...``, plus ``test_sampler_draws_...`` for the sampler's own;
+* uniform pixel weights in sampling: ``test_sampler_draws_...``, ``test_estimator_samples_...``,
+  ``test_only_correct_scoring_...``;
+* also caught: gamma dropped from the mask term (the three sampling-sensitive tests), no
+  3 x 3 max-pool in ``s_C``, object/background swapped in ``s_M``, ``s_C / log 2`` instead of
+  ``/ log |S|`` (``test_scores_match_hand_computed_sums``, the last two also the sphere test).
 """
 
 from __future__ import annotations
