@@ -31,8 +31,13 @@ from surfemb_core.geometry.pose import Pose, check_K
 
 #: BOP19 VSD visibility tolerance delta, mm (all BOP datasets but ITODD use 15 mm)
 VSD_DELTA_MM = 15.0
-#: BOP19 VSD misalignment tolerances tau, fractions of the diameter
-VSD_TAUS = tuple(round(0.05 * i, 2) for i in range(1, 11))
+#: The BOP toolkit's ``np.arange(0.05, 0.51, 0.05)``, value for value: its third and seventh
+#: entries are 0.15000000000000002 and 0.35000000000000003, so an error of exactly 0.15 counts
+#: as below the threshold 0.15 (``round(0.05 i, 2)`` would not). Used as the VSD taus and the
+#: VSD and MSSD correctness thresholds, exactly as ``eval_bop19_pose.py`` does.
+BOP19_FRACTIONS = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))
+#: BOP19 VSD misalignment tolerances tau, fractions of the diameter (the toolkit's values)
+VSD_TAUS = BOP19_FRACTIONS
 
 # upper bound on the number of float64 elements of one intermediate array (chunking)
 _CHUNK_ELEMS = 1 << 22

@@ -27,13 +27,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from surfemb_core.errors import ShapeError
+from surfemb_core.eval.metrics import BOP19_FRACTIONS
 
-#: BOP19 correctness thresholds of MSSD, fractions of the object diameter
-MSSD_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 11))
-#: BOP19 correctness thresholds of MSPD, pixels at a 640 px wide image (scaled by width / 640)
-MSPD_THRESHOLDS = tuple(float(5 * i) for i in range(1, 11))
-#: BOP19 VSD correctness thresholds (on the VSD error, in [0, 1])
-VSD_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 11))
+#: BOP19 correctness thresholds of MSSD, fractions of the object diameter: the toolkit's
+#: ``np.arange(0.05, 0.51, 0.05)`` values (``metrics.BOP19_FRACTIONS``)
+MSSD_THRESHOLDS = BOP19_FRACTIONS
+#: BOP19 correctness thresholds of MSPD, pixels at a 640 px wide image (scaled by width / 640):
+#: the toolkit's ``np.arange(5, 51, 5)``
+MSPD_THRESHOLDS = tuple(float(x) for x in np.arange(5, 51, 5))
+#: BOP19 VSD correctness thresholds (on the VSD error, in [0, 1]), the toolkit's values
+VSD_THRESHOLDS = BOP19_FRACTIONS
 #: LINEMOD-style ADD / ADD-S threshold, fraction of the diameter
 ADD_THRESHOLDS = (0.1,)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from surfemb_core.eval.vsd import vsd
+from surfemb_core.eval.vsd import render_depth, vsd
 from surfemb_core.geometry.pose import Pose
 
 K = np.array([[600.0, 0.0, 160.0], [0.0, 600.0, 120.0], [0.0, 0.0, 1.0]])
@@ -34,8 +34,9 @@ def box():
 def test_vsd_box_shifted_along_z(renderer, box):
     gt = Pose(np.eye(3), np.array([0.0, 0.0, 600.0]))
     est = Pose(np.eye(3), np.array([0.0, 0.0, 650.0]))  # 50 mm further away
-    depth_gt = renderer.render_object(box, K, gt, W, H).depth
-    depth_est = renderer.render_object(box, K, est, W, H).depth
+    # the renders vsd() makes (toolkit pixel centres: principal point -0.5 px)
+    depth_gt = render_depth(renderer, box, K, gt, W, H)
+    depth_est = render_depth(renderer, box, K, est, W, H)
     n_gt, n_est = int((depth_gt > 0).sum()), int((depth_est > 0).sum())
     # the front face (z = t - 10) fills the silhouette: 100 mm at 590 / 600 mm
     assert n_gt == pytest.approx((100 * 600 / 590) ** 2, rel=0.03)

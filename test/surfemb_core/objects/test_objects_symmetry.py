@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -101,41 +104,12 @@ def test_info_roundtrip():
 
 
 def _toolkit_get_symmetry_transformations(model_info, max_sym_disc_step):
-    """The BOP toolkit's ``misc.get_symmetry_transformations``, written out independently
-    (plain loops, the toolkit's ``transform.rotation_matrix`` formula)."""
-    def rotation_matrix(angle, direction):
-        d = np.asarray(direction, float)[:3]
-        d = d / np.sqrt(np.dot(d, d))
-        sina, cosa = np.sin(angle), np.cos(angle)
-        R = np.diag([cosa, cosa, cosa]) + np.outer(d, d) * (1.0 - cosa)
-        d = d * sina
-        R += np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
-        return R
+    """The toolkit's rule, written out independently (test/surfemb_core/eval/
+    toolkit_reference.py), as (N, 4, 4) matrices."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
+    from toolkit_reference import symmetry_array
 
-    trans_disc = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
-    for sym in model_info.get("symmetries_discrete", []):
-        m = np.reshape(sym, (4, 4))
-        trans_disc.append({"R": m[:3, :3], "t": m[:3, 3].reshape((3, 1))})
-    trans_cont = []
-    for sym in model_info.get("symmetries_continuous", []):
-        axis = np.array(sym["axis"])
-        offset = np.array(sym["offset"]).reshape((3, 1))
-        n = int(np.ceil(np.pi / max_sym_disc_step))
-        step = 2.0 * np.pi / n
-        for i in range(0, n):
-            R = rotation_matrix(i * step, axis)
-            trans_cont.append({"R": R, "t": -R.dot(offset) + offset})
-    trans = []
-    for td in trans_disc:
-        if trans_cont:
-            for tc in trans_cont:
-                trans.append({"R": tc["R"].dot(td["R"]), "t": tc["R"].dot(td["t"]) + tc["t"]})
-        else:
-            trans.append(td)
-    out = np.tile(np.eye(4), (len(trans), 1, 1))
-    for k, tr in enumerate(trans):
-        out[k, :3, :3], out[k, :3, 3] = tr["R"], tr["t"][:, 0]
-    return out
+    return symmetry_array(model_info, max_sym_disc_step)
 
 
 @pytest.mark.parametrize("step", [0.01, 0.05, 0.3])
