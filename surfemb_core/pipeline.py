@@ -68,6 +68,7 @@ __all__ = [
     "load_pipeline",
     "oracle_pipeline",
     "oracle_surfaces",
+    "synthetic_frame",
 ]
 
 
