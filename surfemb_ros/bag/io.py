@@ -145,6 +145,22 @@ class BagWriter:
         self._writer.write(self._conns[topic], int(stamp_ns), data)
         self.counts[topic] += 1
 
+    def flush(self) -> None:
+        """End the current MCAP chunk and hand it to the OS, so that a killed process
+        (SIGKILL) loses at most what was written after the last flush.
+
+        ``rosbags``' MCAP writer keeps up to 1 MiB of messages in memory before it writes a
+        chunk; this closes the pending chunk early (its ``close_chunk``, checked with rosbags
+        0.11.9). A storage without that method is left as it is.
+        """
+        st = getattr(self._writer, "storage", None)
+        chunk = getattr(st, "chunk", None)
+        if st is None or not hasattr(st, "close_chunk") or chunk is None:
+            return
+        if chunk.bio.tell():
+            st.close_chunk()
+        st.bio.flush()
+
     def close(self) -> None:
         """Finish the MCAP file (summary, footer) and write ``metadata.yaml``."""
         if not self.closed:

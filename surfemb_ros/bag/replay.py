@@ -242,6 +242,7 @@ def _prepare_output(cfg: ReplayConfig, fs: FrameSet, detections_topic: str):
                 writer.add_topic(m.topic, m.msgtype, schema=info.schema
                                  if info.schema[1] else None)
             writer.write(m.topic, m.data, m.log_time_ns)
+        writer.flush()
     except BaseException:
         writer.close()
         raise
@@ -337,6 +338,7 @@ def replay_bag(cfg: ReplayConfig, pipeline_factory: Callable | None = None,
                     rlog.append_image(frame.scene_id, frame.im_id, [])
                 else:
                     _write_frame(writer, fs, frame, outputs, qos_kinds)
+                    writer.flush()  # the frame is on disk before results.csv says so
                     rlog.append_image(frame.scene_id, frame.im_id, outputs.rows)
                 summary.processed += 1
                 summary.wall_s = time.perf_counter() - t0

@@ -88,3 +88,8 @@ def oracle_factory(tiny_scenes):
 @pytest.fixture
 def fast_params():
     return dict(FAST_PARAMS)
+
+
+@pytest.fixture(scope="session")
+def fast_params_session():
+    return dict(FAST_PARAMS)
