@@ -95,6 +95,10 @@ def _check_size(width, height) -> tuple[int, int]:
 
 
 _MAX_FBOS = 8
+#: shadow-map depth bias: a fragment is lit when its light-frame z is at most the caster's
+#: z + SHADOW_BIAS_REL * z + SHADOW_BIAS_MM (avoids self-shadowing "acne")
+SHADOW_BIAS_REL = 0.004
+SHADOW_BIAS_MM = 1.0
 
 
 class _GpuMesh:
@@ -197,6 +201,52 @@ def _mat4_bytes(P: np.ndarray) -> bytes:
     return np.asarray(P, dtype=np.float32).T.tobytes()
 
 
+def light_frame(light_pos: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4, 4) float64 map from the camera frame to a light's frame (mm), z towards ``target``.
+
+    Args:
+        light_pos: (3,) mm, camera frame.
+        target: (3,) mm, camera frame, the point the light frame looks at.
+    """
+    z = np.asarray(target, np.float64) - np.asarray(light_pos, np.float64)
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    V = np.eye(4)
+    V[:3, :3] = np.stack([x, y, z])
+    V[:3, 3] = -V[:3, :3] @ np.asarray(light_pos, np.float64)
+    return V
+
+
+def shadow_camera(V: np.ndarray, spheres: list[tuple[np.ndarray, float]], size: int
+                  ) -> tuple[np.ndarray, float, float] | None:
+    """Intrinsics and clipping planes of a light's view that encloses bounding spheres.
+
+    Args:
+        V: (4, 4) camera frame -> light frame.
+        spheres: (centre (3,) mm camera frame, radius mm) of the shadow casters.
+        size: shadow map side, pixels.
+
+    Returns:
+        (K (3, 3), near, far) mm, or None when the light is inside a sphere (no shadow map).
+    """
+    tan_max, z_lo, z_hi = 0.0, np.inf, 0.0
+    for c, r in spheres:
+        q = V[:3, :3] @ c + V[:3, 3]
+        if q[2] - r <= 1e-3:
+            return None
+        tan_max = max(tan_max, (max(abs(q[0]), abs(q[1])) + r) / (q[2] - r))
+        z_lo, z_hi = min(z_lo, q[2] - r), max(z_hi, q[2] + r)
+    if not spheres or tan_max <= 0:
+        return None
+    f = 0.5 * size / tan_max
+    c0 = 0.5 * (size - 1)
+    K = np.array([[f, 0.0, c0], [0.0, f, c0], [0.0, 0.0, 1.0]])
+    return K, 0.95 * z_lo, 1.05 * z_hi
+
+
 class Renderer:
     """Renders object models with moderngl (EGL, headless; GPU when the driver has one).
 
@@ -218,12 +268,13 @@ class Renderer:
         self._meshes: dict[str, _GpuMesh] = {}
         self._fbos: dict[tuple, tuple] = {}
         self._progs: dict[str, object] = {}
+        self._shadow: dict[int, tuple] = {}
 
     # ------------------------------------------------------------------ GL state
     def _context(self):
         pid = os.getpid()
         if self._ctx is None or self._pid != pid:
-            self._meshes, self._fbos, self._progs = {}, {}, {}
+            self._meshes, self._fbos, self._progs, self._shadow = {}, {}, {}, {}
             self._ctx = get_context()
             self._pid = pid
         return self._ctx
@@ -287,7 +338,63 @@ class Renderer:
                 depth.release()
             for p in self._progs.values():
                 p.release()
-        self._meshes, self._fbos, self._progs = {}, {}, {}
+            for res in self._shadow.values():
+                for r in res:
+                    r.release()
+        self._meshes, self._fbos, self._progs, self._shadow = {}, {}, {}, {}
+
+    def _shadow_target(self, size: int):
+        """(fbo, texture, depth) of a square shadow map (0 = 1x1 dummy), cached per size."""
+        if size not in self._shadow:
+            ctx = self._ctx
+            side = max(size, 1)
+            tex = ctx.texture((side, side), 4, dtype="f4")
+            tex.filter = (self._nearest(), self._nearest())
+            tex.repeat_x = tex.repeat_y = False
+            depth = ctx.depth_renderbuffer((side, side))
+            fbo = ctx.framebuffer(color_attachments=[tex], depth_attachment=depth)
+            if size == 0:
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+            self._shadow[size] = (fbo, tex, depth)
+        return self._shadow[size]
+
+    @staticmethod
+    def _nearest():
+        import moderngl
+
+        return moderngl.NEAREST
+
+    def _render_shadow_map(self, scene: SceneSpec):
+        """Render the shadow casters' light-frame depth; returns (texture, V, P) or None."""
+        light = scene.lights[int(scene.shadow_light)]
+        casters = [so for so in scene.objects if so.casts_shadow]
+        if not casters:
+            return None
+        spheres = [(so.pose.R_cam_obj @ so.obj.center + so.pose.t_cam_obj, so.obj.radius * 1.01)
+                   for so in casters]
+        target = np.mean([c for c, _ in spheres], axis=0)
+        V = light_frame(light.position, target)
+        S = int(scene.shadow_map_size)
+        cam = shadow_camera(V, spheres, S)
+        if cam is None:
+            return None
+        K, n, f = cam
+        P = projection_matrix(K, S, S, n, f)
+        fbo, tex, _ = self._shadow_target(S)
+        self._begin(fbo, S, S)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        prog = self._program("object")
+        _set(prog, "P", _mat4_bytes(P))
+        for so in casters:
+            R = V[:3, :3] @ so.pose.R_cam_obj
+            t = V[:3, :3] @ so.pose.t_cam_obj + V[:3, 3]
+            _set(prog, "R", _mat3_bytes(R))
+            _set(prog, "t", tuple(float(x) for x in t))
+            _set(prog, "center", tuple(float(x) for x in so.obj.center))
+            _set(prog, "inv_radius", float(1.0 / so.obj.radius))
+            self._draw(self._mesh(so.obj), "object", prog)
+        # GL window y is up in both the map and its lookup: P's flip cancels out.
+        return tex, V, P
 
     def _begin(self, fbo, width: int, height: int) -> None:
         import moderngl
@@ -394,6 +501,9 @@ class Renderer:
                 f"background is {scene.background.shape[:2]}, image is {(height, width)}"
             )
         self._context()
+        shadow = None
+        if scene.shadow_light is not None and scene.objects:
+            shadow = self._render_shadow_map(scene)
         fbo = self._fbo("scene", width, height)
         self._begin(fbo, width, height)
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -418,6 +528,18 @@ class Renderer:
             _set(prog, "light_col", lc.tobytes())
             _set(prog, "ambient", tuple(float(x) for x in scene.ambient))
             _set(prog, "tex", 0)
+            _set(prog, "shadow_tex", 1)
+            if shadow is not None:
+                tex, V, P_l = shadow
+                _set(prog, "shadow_light", int(scene.shadow_light))
+                _set(prog, "shadow_V", _mat4_bytes(V))
+                _set(prog, "shadow_P", _mat4_bytes(P_l))
+                _set(prog, "shadow_bias_rel", SHADOW_BIAS_REL)
+                _set(prog, "shadow_bias_mm", SHADOW_BIAS_MM)
+            else:
+                tex = self._shadow_target(0)[1]
+                _set(prog, "shadow_light", -1)
+            tex.use(1)
             for i, so in enumerate(scene.objects):
                 gm = self._mesh(so.obj)
                 mat = so.material

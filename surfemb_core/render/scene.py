@@ -82,11 +82,14 @@ class SceneObject:
         obj: the object model.
         pose: object-to-camera pose (mm).
         material: appearance.
+        casts_shadow: drawn into the shadow map (a support plane that only receives shadows
+            sets it False).
     """
 
     obj: ObjectModel
     pose: Pose
     material: Material = field(default_factory=Material)
+    casts_shadow: bool = True
 
 
 def default_lights() -> tuple[Light, ...]:
@@ -108,6 +111,9 @@ class SceneSpec:
         background: (H, W, 3) uint8 RGB image shown where no object is, or None (black).
         near: near clipping plane, mm (None: chosen from the objects' bounding spheres).
         far: far clipping plane, mm (None: chosen from the objects' bounding spheres).
+        shadow_light: index into ``lights`` of the one light that casts shadows (shadow
+            mapping from its position towards the shadow casters), or None: no shadows.
+        shadow_map_size: side of the square shadow map, pixels.
     """
 
     objects: Sequence[SceneObject]
@@ -116,10 +122,18 @@ class SceneSpec:
     background: np.ndarray | None = None
     near: float | None = None
     far: float | None = None
+    shadow_light: int | None = None
+    shadow_map_size: int = 1024
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "objects", tuple(self.objects))
         object.__setattr__(self, "lights", tuple(self.lights))
+        if self.shadow_light is not None and not 0 <= int(self.shadow_light) < len(self.lights):
+            raise ConfigError(f"shadow_light {self.shadow_light} is not a light index "
+                              f"(there are {len(self.lights)} lights)")
+        if not 16 <= int(self.shadow_map_size) <= 8192:
+            raise ConfigError(f"shadow_map_size must be in [16, 8192], got "
+                              f"{self.shadow_map_size}")
         object.__setattr__(self, "ambient", _vec3(self.ambient, "ambient", 0.0, 1.0))
         if len(self.lights) > MAX_LIGHTS:
             raise ConfigError(f"at most {MAX_LIGHTS} lights, got {len(self.lights)}")

@@ -15,6 +15,9 @@ import numpy as np
 from surfemb_core.data.synth.scene_sampler import hsv_to_rgb
 
 KINDS = ("noise", "gradient", "stripes", "checker", "flat")
+#: further kinds with ``SynthConfig.extra_backgrounds``: wood grain (rings warped by noise),
+#: tiles with grout lines, soft colour blobs (out-of-focus photographs), woven fabric
+EXTRA_KINDS = ("wood", "tiles", "blobs", "weave")
 
 
 def _color(rng: np.random.Generator) -> np.ndarray:
@@ -55,9 +58,11 @@ def _two_colors(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
     return c0 + (c1 - c0) * t[..., None]
 
 
-def texture(rng: np.random.Generator, h: int, w: int, kind: str | None = None) -> np.ndarray:
-    """One procedural texture, (h, w, 3) float32 RGB in [0, 1]."""
-    kind = kind or KINDS[int(rng.integers(len(KINDS)))]
+def texture(rng: np.random.Generator, h: int, w: int, kind: str | None = None,
+            kinds: tuple[str, ...] = KINDS) -> np.ndarray:
+    """One procedural texture, (h, w, 3) float32 RGB in [0, 1] (``kind`` None: one of
+    ``kinds`` at random)."""
+    kind = kind or kinds[int(rng.integers(len(kinds)))]
     if kind == "noise":
         if rng.random() < 0.5:
             return value_noise(rng, h, w, 3)
@@ -83,6 +88,41 @@ def texture(rng: np.random.Generator, h: int, w: int, kind: str | None = None) -
         return _two_colors(rng, ((u + v) % 2).astype(np.float32))
     if kind == "flat":
         return np.broadcast_to(_color(rng).astype(np.float32), (h, w, 3)).copy()
+    if kind == "wood":
+        warp = value_noise(rng, h, w, 1, octaves=3)[..., 0]
+        period = rng.uniform(4.0, 30.0)
+        t = _coords(h, w, rng) / np.float32(period) + np.float32(rng.uniform(2, 8)) * warp
+        ring = (0.5 + 0.5 * np.sin(2 * np.pi * t)).astype(np.float32) ** 3
+        base = hsv_to_rgb(rng.uniform(0.03, 0.12), rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.9))
+        dark = base * rng.uniform(0.4, 0.8)
+        fine = 0.9 + 0.1 * value_noise(rng, h, w, 1, octaves=4)
+        return ((base + (dark - base) * ring[..., None]) * fine).astype(np.float32)
+    if kind == "tiles":
+        period = rng.uniform(16.0, 120.0)
+        grout = rng.uniform(0.04, 0.12)
+        u = _coords(h, w, rng) / np.float32(period)
+        v = _coords(h, w, rng) / np.float32(period)
+        line = (np.minimum(u % 1.0, v % 1.0) < grout).astype(np.float32)
+        cell = (np.floor(u) * 7.0 + np.floor(v) * 13.0) % 5.0 / 5.0
+        c0, c1, cg = (_color(rng).astype(np.float32) for _ in range(3))
+        tiles = c0 + (c1 - c0) * (0.3 * cell.astype(np.float32))[..., None]
+        return tiles * (1.0 - line[..., None]) + cg * line[..., None]
+    if kind == "blobs":
+        img = np.broadcast_to(_color(rng).astype(np.float32), (h, w, 3)).copy()
+        for _ in range(int(rng.integers(4, 16))):
+            cy, cx = rng.uniform(0, h), rng.uniform(0, w)
+            r = rng.uniform(0.05, 0.4) * max(h, w)
+            y, x = np.ogrid[:h, :w]
+            m = np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * r * r)).astype(np.float32)
+            img = img * (1.0 - m[..., None]) + _color(rng).astype(np.float32) * m[..., None]
+        return img
+    if kind == "weave":
+        period = rng.uniform(3.0, 14.0)
+        u = _coords(h, w, rng) * np.float32(2 * np.pi / period)
+        v = _coords(h, w, rng) * np.float32(2 * np.pi / period)
+        t = 0.5 + 0.25 * (np.sin(u) * np.sign(np.sin(v / 2)) + np.sin(v) *
+                          np.sign(np.cos(u / 2)))
+        return _two_colors(rng, np.clip(t, 0.0, 1.0).astype(np.float32))
     raise ValueError(f"unknown texture kind {kind!r}")
 
 
@@ -120,16 +160,17 @@ def draw_clutter(rng: np.random.Generator, img: np.ndarray, n: int) -> None:
             cv2.line(img, (cx, cy), (x2, y2), color, int(rng.integers(1, 10)), cv2.LINE_AA)
 
 
-def random_background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+def random_background(rng: np.random.Generator, h: int, w: int,
+                      kinds: tuple[str, ...] = KINDS) -> np.ndarray:
     """A random procedural background with clutter, (h, w, 3) uint8 RGB.
 
-    Textures are computed at half resolution and upsampled (bilinear); clutter is drawn at full
-    resolution.
+    Textures (of ``kinds``; ``KINDS + EXTRA_KINDS`` for more variety) are computed at half
+    resolution and upsampled (bilinear); clutter is drawn at full resolution.
     """
     hs, ws = max(2, h // 2), max(2, w // 2)
-    img = texture(rng, hs, ws)
+    img = texture(rng, hs, ws, kinds=kinds)
     if rng.random() < 0.5:
-        other = texture(rng, hs, ws)
+        other = texture(rng, hs, ws, kinds=kinds)
         m = value_noise(rng, hs, ws, 1, octaves=2)
         if rng.random() < 0.5:
             m = (m > 0.5).astype(np.float32)

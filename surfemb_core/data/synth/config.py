@@ -56,6 +56,18 @@ class SynthConfig:
         depth_scale: mm per unit of the uint16 depth PNG (BOP's ``depth_scale``).
         jpg_quality: JPEG quality of rgb images.
         commit_every: images per atomic commit of a scene's JSON files.
+        shadows: shadow mapping from the strongest light of each image (objects shadow each
+            other and the support plane).
+        support_plane: tabletop scenes: objects rest in stable poses on a random plane that
+            shows the background texture (``data/synth/tabletop.py``), instead of floating.
+        plane_elevation_deg: (min, max) angle between the optical axis and the support plane,
+            degrees (90: looking straight down).
+        sensor_effects: probability of each image-space camera effect (exposure, white
+            balance, defocus, noise, JPEG; ``data/synth/sensor.py``); 0 = none.
+        extra_backgrounds: draw backgrounds from more texture kinds (wood, tiles, blobs, weave).
+
+    The last five fields are off by default, and a data set's saved config lists them only when
+    they are not (so data sets made before they existed still resume).
     """
 
     seed: int = 0
@@ -80,11 +92,16 @@ class SynthConfig:
     depth_scale: float = 0.1
     jpg_quality: int = 95
     commit_every: int = 50
+    shadows: bool = False
+    support_plane: bool = False
+    plane_elevation_deg: tuple[float, float] = (20.0, 80.0)
+    sensor_effects: float = 0.0
+    extra_backgrounds: bool = False
 
     def __post_init__(self) -> None:
         for name in ("targets_per_image", "distractors_per_image", "lights_per_image",
                      "fx_range", "size_range", "light_intensity", "ambient_range",
-                     "specular_range", "shininess_range"):
+                     "specular_range", "shininess_range", "plane_elevation_deg"):
             value = getattr(self, name)
             try:
                 object.__setattr__(self, name, tuple(value))
@@ -122,14 +139,22 @@ class SynthConfig:
         if not 0.0 < self.depth_scale <= 100.0:
             raise ConfigError(
                 f"SynthConfig.depth_scale must be in (0, 100] mm, got {self.depth_scale}")
+        _check_range("plane_elevation_deg", self.plane_elevation_deg, 5.0, 90.0)
+        if not 0.0 <= self.sensor_effects <= 1.0:
+            raise ConfigError(f"SynthConfig.sensor_effects must be in [0, 1], got "
+                              f"{self.sensor_effects}")
         if not 1 <= self.jpg_quality <= 100:
             raise ConfigError(f"SynthConfig.jpg_quality must be in [1, 100], got "
                               f"{self.jpg_quality}")
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (pairs as lists)."""
-        return {k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in dataclasses.asdict(self).items()}
+        """JSON-ready dict (pairs as lists); the optional realism fields only when not default."""
+        out = {}
+        for k, v in dataclasses.asdict(self).items():
+            if k in OPTIONAL_FIELDS and v == OPTIONAL_FIELDS[k]:
+                continue
+            out[k] = list(v) if isinstance(v, tuple) else v
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SynthConfig:
@@ -139,3 +164,11 @@ class SynthConfig:
         if unknown:
             raise ConfigError(f"unknown SynthConfig fields: {sorted(unknown)}")
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+#: fields added after data sets were first written, with their defaults (omitted from
+#: ``to_dict`` when at the default, so older data sets keep matching their saved config)
+OPTIONAL_FIELDS: dict[str, Any] = {
+    "shadows": False, "support_plane": False, "plane_elevation_deg": (20.0, 80.0),
+    "sensor_effects": 0.0, "extra_backgrounds": False,
+}

@@ -17,6 +17,12 @@ Ground truth per target instance ``k`` (distractors occlude but get no GT):
 - ``bbox_obj``: box of the full silhouette, extended beyond the image like BOP's (which renders
   on an enlarged canvas): on each side where the mask touches the image border, the extent of
   the projected mesh vertices is used instead.
+
+Options closer to real photographs (``SynthConfig``, all off by default): ``support_plane``
+(tabletop scenes, ``tabletop.py``; the plane gets depth but no ground truth and occludes
+nothing), ``shadows`` (shadow mapping from the strongest light), ``sensor_effects``
+(``sensor.py``, drawn from a stream of their own: the scene does not change) and
+``extra_backgrounds``.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ import trimesh
 from surfemb_core.bop import io as bop_io
 from surfemb_core.bop.io import InstanceGT, InstanceInfo, SceneCamera
 from surfemb_core.data.synth import scene_sampler as ss
-from surfemb_core.data.synth.backgrounds import random_background
+from surfemb_core.data.synth.backgrounds import EXTRA_KINDS, KINDS, random_background
 from surfemb_core.data.synth.config import SynthConfig
 from surfemb_core.data.synth.distractors import primitive_pool
 from surfemb_core.data.synth.silhouettes import SilhouetteRenderer
@@ -47,6 +53,8 @@ CREASE_ANGLE_DEG = 45.0
 _DEPTH_MARGIN_MM = 1.0
 #: Above this many vertices, box/overlap tests use the convex hull's vertices.
 _HULL_MIN_VERTS = 200
+#: Tag of the random stream of the sensor effects (apart from the scene's).
+SENSOR_STREAM = 0x5E45
 
 
 def _box_from_mask(mask: np.ndarray) -> np.ndarray:
@@ -150,6 +158,8 @@ class SynthGenerator:
         self._silhouettes = SilhouetteRenderer()
         self._hull: dict[int, np.ndarray] = {}
         self._shading: dict[int, ObjectModel] = {}
+        self._rest: dict = {}  # stable resting poses per mesh (tabletop scenes)
+        self._plane: ObjectModel | None = None
 
     @property
     def renderer(self):
@@ -209,10 +219,17 @@ class SynthGenerator:
                 objs.append(self.primitives[int(rng.integers(len(self.primitives)))])
             else:
                 objs.append(self.distractor_meshes[int(rng.integers(len(self.distractor_meshes)))])
-        centers = np.array([o.center for o in objs])
-        radii = np.array([o.radius for o in objs])
-        diams = np.array([o.diameter for o in objs])
-        poses = ss.sample_poses(rng, centers, radii, diams, K, cfg)
+        table = None
+        if cfg.support_plane:
+            from surfemb_core.data.synth.tabletop import sample_tabletop
+
+            table = sample_tabletop(rng, objs, K, cfg, self._rest)
+            poses = table.poses
+        else:
+            centers = np.array([o.center for o in objs])
+            radii = np.array([o.radius for o in objs])
+            diams = np.array([o.diameter for o in objs])
+            poses = ss.sample_poses(rng, centers, radii, diams, K, cfg)
         scene_objs, n_targets, placed = [], 0, []
         for k, (obj, pose) in enumerate(zip(objs, poses)):
             mat = ss.sample_material(rng, cfg, obj.has_vertex_colors or obj.has_texture)
@@ -225,12 +242,32 @@ class SynthGenerator:
             n_targets += int(k < n_t)
         center = np.mean(placed, axis=0) if placed else np.array([0.0, 0.0, 1000.0])
         lights, ambient = ss.sample_lights(rng, cfg, center)
-        background = random_background(rng, cfg.height, cfg.width)
+        kinds = KINDS + EXTRA_KINDS if cfg.extra_backgrounds else KINDS
+        background = random_background(rng, cfg.height, cfg.width, kinds)
+        if table is not None:
+            from surfemb_core.data.synth.tabletop import (
+                lift_light_above_plane,
+                support_plane_object,
+            )
+
+            lights = [dataclasses.replace(li, position=lift_light_above_plane(li.position,
+                                                                              table))
+                      for li in lights]
+            if self._plane is None:
+                self._plane = support_plane_object()
+            scene_objs.append(SceneObject(
+                self._plane, Pose(table.R_cam_plane, table.p0),
+                Material(base_color=np.ones(3), specular=0.0, shininess=1.0,
+                         use_texture=False), casts_shadow=False))
+        shadow_light = None
+        if cfg.shadows and lights:
+            shadow_light = int(np.argmax([li.intensity for li in lights]))
         spec = SceneSpec(
             objects=scene_objs,
             lights=[Light(li.position, li.color, li.intensity) for li in lights],
             ambient=np.clip(ambient, 0.0, 1.0),
             background=background,
+            shadow_light=shadow_light,
         )
         return spec, K, n_targets
 
@@ -243,7 +280,25 @@ class SynthGenerator:
         r = self.renderer
         # composite the background here (cheaper than the renderer's boolean indexing)
         out = r.render_scene(dataclasses.replace(spec, background=None), K, W, H)
-        rgb = np.where((out.instance_ids >= 0)[..., None], out.rgb, spec.background)
+        objects = list(spec.objects)
+        if self._plane is not None and objects and objects[-1].obj is self._plane:
+            # the support plane shows the background texture, lit (and shadowed) as rendered
+            plane_idx = len(objects) - 1
+            objects = objects[:-1]
+            on_plane = out.instance_ids == plane_idx
+            shade = out.rgb.astype(np.float32) / 255.0
+            lit_bg = np.clip(spec.background.astype(np.float32) * shade + 0.5, 0, 255
+                             ).astype(np.uint8)
+            rgb = np.where((out.instance_ids >= 0)[..., None], out.rgb, spec.background)
+            rgb = np.where(on_plane[..., None], lit_bg, rgb)
+        else:
+            rgb = np.where((out.instance_ids >= 0)[..., None], out.rgb, spec.background)
+        if cfg.sensor_effects > 0:
+            from surfemb_core.data.synth.sensor import apply_sensor_effects
+
+            fx_rng = np.random.default_rng(np.random.SeedSequence(
+                [int(cfg.seed), int(scene_id), int(im_id), SENSOR_STREAM]))
+            rgb = apply_sensor_effects(np.ascontiguousarray(rgb), fx_rng, cfg.sensor_effects)
         # depth as stored: round to the uint16 grid, drop what does not fit (BOP: 0 = no data)
         q = np.round(out.depth.astype(np.float64) / cfg.depth_scale)
         q[q > 65535] = 0
@@ -251,7 +306,7 @@ class SynthGenerator:
         valid = q > 0
         boxes = []  # projected-vertex boxes (x1, y1, x2, y2) and depth range of every instance
         uvs = []
-        for so in spec.objects:
+        for so in objects:  # the support plane occludes nothing (objects rest on top of it)
             pts = so.pose.transform(self._hull_vertices(so.obj))
             uv = (pts @ K.T)
             uv = uv[:, :2] / uv[:, 2:3]
