@@ -32,7 +32,7 @@ to, else kept. Two poses ``A`` and ``B`` are equivalent when
 ``[x, y, z (mm), rx, ry, rz (rad)]`` order: the translation ``t_cam_obj`` and a small rotation
 about the *camera* axes, ``R = exp([r]_x) R_hat`` (the fixed-axis order of ROS'
 ``PoseWithCovariance``; the ROS edge converts mm to m). Method ``"hessian"`` (default): the
-Laplace approximation of the refinement likelihood,
+Laplace approximation of the refinement likelihood plus a model-error term (below),
 
     Sigma = (-d^2 L / d theta^2)^-1 at the final pose,  L = n_eff * mean_i log p(c_i | q(pi(c_i))),
 
@@ -43,23 +43,30 @@ differences of the analytic gradient with a step of ``step_px`` pixels (``step_p
 the objective is piecewise bilinear, so this is the curvature smoothed over about a pixel),
 and ``n_eff`` the number of distinct crop pixels the visible samples project to (each pixel's
 query counted as one observation; the samples are denser than the pixels). The information
-matrix is symmetrised and eigendecomposed; each covariance eigenvalue ``1 / lambda`` is
-clipped to ``[floor^2, cap^2]`` (``lambda <= 0``, a flat or saddle direction, gives ``cap^2``),
-with ``floor = min_std_px * z / f`` mm and ``cap = max_std_diameters * d`` mm in ``theta``
-space (rotation: ``cap / radius`` rad, 2 rad at the default of one diameter), then mapped to
-the output order by the exact linearisation of the refinement's parametrisation. Method
+matrix is symmetrised and eigendecomposed; the Laplace covariance has eigenvalues
+``1 / lambda`` (``lambda <= 0``, a flat or saddle direction, gives ``cap^2``). A model-error
+term is added, ``Sigma_theta += model_std_px^2 Q^-1`` with ``Q = mean_i M_i^T M_i`` and
+``M_i`` (2, 6) the Jacobian of visible sample i's projection (pixels per mm of ``theta``): the
+covariance of an error that moves the visible surface by ``model_std_px`` pixels RMS in every
+pose direction (default 0.5 px; 0 gives the plain Laplace approximation). Its eigenvalues are
+clipped to ``[floor^2, cap^2]``, ``floor = min_std_px * z / f`` mm and
+``cap = max_std_diameters * d`` mm in ``theta`` space (rotation: ``cap / radius`` rad, 2 rad
+at the default of one diameter), and it is mapped to the output order by the exact
+linearisation of the refinement's parametrisation. Method
 ``"spread"`` (also the fallback when fewer than ``min_points`` samples are visible or the
 Hessian is not finite): the second moment of the ``spread_top`` best scored hypotheses'
 offsets from the final pose, ``(t_i - t_hat, log(R_i R_hat^T))``, with the same floor and cap
 (the cap alone when there are fewer than two). The result is always finite, symmetric and
 positive definite.
 
-Weak points (see docs/python_api.md): the pixels are treated as independent observations
-and the covariance is local, so it is optimistic: on oracle crops with a correct pose the
-median ``e^T Sigma^-1 e`` was about 40 against 5.35 for a calibrated 6-D Gaussian (standard
-deviations about 2.7 x too small, mostly along the optical axis, where the error is a bias);
-``inflation`` scales the covariance. The visible set is fixed at the final pose; after an
-RGB-D depth adjustment the depth is set by the sensor, which the RGB likelihood ignores.
+Weak points (see docs/python_api.md for the measurements): the pixels are treated as
+independent observations and the curvature is local, so the Laplace part alone is optimistic
+(on oracle crops with a correct pose the median ``e^T Sigma^-1 e`` was 47 to 7,400 against
+5.35 for a calibrated 6-D Gaussian; the model-error term brings it to 0.4 to 13); a pose stuck
+in a local optimum of the refinement looks as certain as a converged one (those errors are
+what the alternatives show). ``inflation`` scales the Laplace part. The visible set is fixed at
+the final pose; after an RGB-D depth adjustment the depth is set by the sensor, which the RGB
+likelihood ignores.
 """
 
 from __future__ import annotations
@@ -411,6 +418,29 @@ def build_likelihood(
     return prob, n_eff
 
 
+def image_motion_metric(prob: RefineProblem) -> np.ndarray:
+    """Mean squared image motion of the visible samples per unit parameter: (6, 6) px^2 / mm^2.
+
+    ``Q = mean_i M_i^T M_i`` with ``M_i`` (2, 6) the Jacobian of sample i's projection with
+    respect to the refinement's parameters ``theta`` at 0 (rotation scaled by the radius).
+    ``d^T Q d`` is the mean squared pixel displacement of the visible surface for an offset
+    ``d``; ``sigma^2 Q^-1`` is the covariance of an error that moves the surface by ``sigma``
+    pixels RMS in every direction of the pose.
+    """
+    a = prob.y.double().cpu().numpy()  # rotated offsets from the centroid at theta = 0
+    X = a + prob.centroid.double().cpu().numpy()
+    K = prob.K
+    Z = np.maximum(X[:, 2], 1e-6)
+    zero = np.zeros_like(Z)
+    gx = np.stack([K[0, 0] / Z, K[0, 1] / Z, -(K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / Z**2], 1)
+    gy = np.stack([zero, K[1, 1] / Z, -K[1, 1] * X[:, 1] / Z**2], axis=1)
+    Q = np.zeros((6, 6))
+    for g in (gx, gy):
+        M = np.concatenate([np.cross(a, g) / prob.scale, g], axis=1)  # (n, 6)
+        Q += M.T @ M
+    return Q / a.shape[0]
+
+
 def _hessian(prob: RefineProblem, step: float) -> np.ndarray:
     """Central differences of the analytic gradient at theta = 0: (6, 6) of -mean log p."""
     H = np.zeros((6, 6))
@@ -454,6 +484,7 @@ def estimate_pose_covariance(
     min_points: int = 20,
     spread_top: int = 20,
     inflation: float = 1.0,
+    model_std_px: float = 0.5,
 ) -> PoseCovariance:
     """Covariance of the estimate's final pose (method and formulas: module docstring).
 
@@ -470,6 +501,11 @@ def estimate_pose_covariance(
         min_points: fewest visible samples for the Hessian.
         spread_top: best hypotheses used by ``"spread"``.
         inflation: factor on the Hessian covariance (> 0; 1: independent pixels).
+        model_std_px: an additive error term ``model_std_px^2 Q^-1`` (``Q`` from
+            :func:`image_motion_metric`): the covariance of an error moving the visible
+            surface by that many pixels RMS in every pose direction (>= 0; 0: the plain
+            Laplace approximation; default 0.5 px, the precision the refinement is meant to
+            reach: median MSPD <= 1 px on sharp oracle crops, issue 11).
 
     Returns:
         A ``PoseCovariance``; ``covariance`` is (6, 6) float64, finite, symmetric, positive
@@ -486,6 +522,9 @@ def estimate_pose_covariance(
     for name, v in positive.items():
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ConfigError(f"{name} must be a positive number, got {v!r}")
+    if not (isinstance(model_std_px, (int, float)) and math.isfinite(model_std_px)
+            and model_std_px >= 0):  # fmt: skip
+        raise ConfigError(f"model_std_px must be a number >= 0, got {model_std_px!r}")
     if estimate.pose is None:
         raise ShapeError(f"the estimate has no pose ({estimate.failure}); no covariance")
     pose = estimate.pose
@@ -514,14 +553,19 @@ def estimate_pose_covariance(
             else:
                 info = n_eff * H
                 lam, V = np.linalg.eigh(info)
-                with np.errstate(divide="ignore"):
-                    c = np.where(lam > 0, inflation / np.where(lam > 0, lam, 1.0), np.inf)
-                cl = np.clip(c, floor**2, cap**2)
-                n_cl = int(np.sum(cl != c))
-                out = J @ ((V * cl) @ V.T) @ J.T
+                c = np.where(lam > 0, inflation / np.where(lam > 0, lam, 1.0), np.inf)
+                n_flat = int(np.sum(c > cap**2))
+                cov_theta = (V * np.minimum(c, cap**2)) @ V.T  # flat directions: the cap
+                if model_std_px > 0:
+                    cov_theta = cov_theta + model_std_px**2 * np.linalg.inv(
+                        image_motion_metric(prob)
+                    )
+                cov_theta, n_cl = _clip_cov(cov_theta, floor, cap)
+                out = J @ cov_theta @ J.T
                 return PoseCovariance(
-                    0.5 * (out + out.T), "hessian", int(prob.y.shape[0]), n_eff, n_cl, info
-                )
+                    0.5 * (out + out.T), "hessian", int(prob.y.shape[0]), n_eff,
+                    max(n_cl, n_flat), info,
+                )  # fmt: skip
     centroid = pose.t_cam_obj + pose.R_cam_obj @ _as_np(surface.points).mean(axis=0)
     J = theta_jacobian(pose.t_cam_obj, centroid, radius)
     cov, n_used, n_cl = _spread(estimate, spread_top, J, floor, cap)

@@ -119,8 +119,9 @@ def _assert_valid_covariance(cov: np.ndarray) -> None:
 def test_covariance_is_larger_for_a_blurred_oracle(mug):
     c = mug.crop(np.random.default_rng(0), res=96, band=0.0)
     est = _estimate_at(c.pose)
-    sharp = estimate_pose_covariance(c.obs, mug.surface, est)
-    blurred = estimate_pose_covariance(_blurred(c.obs, 2.0), mug.surface, est)
+    # the likelihood part alone (no model-error term)
+    sharp = estimate_pose_covariance(c.obs, mug.surface, est, model_std_px=0.0)
+    blurred = estimate_pose_covariance(_blurred(c.obs, 2.0), mug.surface, est, model_std_px=0.0)
     assert sharp.method == blurred.method == "hessian"
     assert sharp.n_clipped == blurred.n_clipped == 0  # neither floor nor cap decides
     for cov in (sharp.covariance, blurred.covariance):
@@ -130,9 +131,48 @@ def test_covariance_is_larger_for_a_blurred_oracle(mug):
     assert np.linalg.slogdet(blurred.covariance)[1] > np.linalg.slogdet(sharp.covariance)[1] + 3
     # a softer distribution (lower query scale) is less certain too
     soft = mug.crop(np.random.default_rng(0), res=96, band=0.0, query_scale=5.0)
-    cov_soft = pose_covariance(soft.obs, mug.surface, _estimate_at(soft.pose))
+    cov_soft = pose_covariance(soft.obs, mug.surface, _estimate_at(soft.pose), model_std_px=0.0)
     assert np.trace(cov_soft[:3, :3]) > np.trace(sharp.covariance[:3, :3])
     assert np.trace(cov_soft[3:, 3:]) > np.trace(sharp.covariance[3:, 3:])
+    # with the default model-error term (the same for both: same pose, same visible surface)
+    cov_s = pose_covariance(c.obs, mug.surface, est)
+    cov_b = pose_covariance(_blurred(c.obs, 2.0), mug.surface, est)
+    assert np.linalg.eigvalsh(cov_b - cov_s).min() > -1e-9 * np.abs(cov_s).max()
+    assert np.trace(cov_b[:3, :3]) > np.trace(cov_s[:3, :3])
+    assert np.trace(cov_b[3:, 3:]) > np.trace(cov_s[3:, 3:])
+
+
+def test_model_error_term_is_pixels_of_image_motion(mug):
+    """``Q`` measures mean squared pixel motion; the default covariance contains
+    ``0.5^2 Q^-1`` (mapped to the output coordinates)."""
+    from surfemb_core.pose.uncertainty import image_motion_metric, theta_jacobian
+
+    c = mug.crop(np.random.default_rng(5), res=96, band=0.0)
+    prob, _ = build_likelihood(c.obs, mug.surface, c.pose)
+    Q = image_motion_metric(prob)
+    px_mm = c.pose.t_cam_obj[2] / c.obs.K_crop[0, 0]
+    d = np.array([0, 0, 0, px_mm, 0, 0])  # theta: 1 px-equivalent translation along x
+    assert d @ Q @ d == pytest.approx(1.0, rel=0.15)  # every sample moves about 1 px
+    # brute force: mean squared displacement of the projections for a small offset
+    K = c.obs.K_crop
+    X = (prob.y + prob.centroid).numpy()
+
+    def proj(P):
+        uv = P @ K.T
+        return uv[:, :2] / uv[:, 2:]
+
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = 0.01 * px_mm
+        R, t = prob.pose(e, c.pose.R_cam_obj, c.pose.t_cam_obj)
+        R0, t0 = c.pose.R_cam_obj, c.pose.t_cam_obj
+        moved = X @ (R @ R0.T).T + (t - R @ R0.T @ t0)
+        msd = np.mean(np.sum((proj(moved) - proj(X)) ** 2, axis=1))
+        assert msd == pytest.approx(e @ Q @ e, rel=0.02)
+    J = theta_jacobian(c.pose.t_cam_obj, prob.centroid.numpy(), prob.scale)
+    cov = pose_covariance(c.obs, mug.surface, _estimate_at(c.pose))
+    lower = J @ (0.25 * np.linalg.inv(Q)) @ J.T
+    assert np.linalg.eigvalsh(cov - lower).min() > -1e-9 * np.abs(cov).max()
 
 
 def test_covariance_units_scale_with_the_scene(mug):
@@ -160,7 +200,7 @@ def test_covariance_is_the_inverse_curvature_in_mm_and_camera_radians(mug):
     c = mug.crop(np.random.default_rng(2), res=96, band=0.0)
     obs = _blurred(c.obs, 2.0)
     pose = c.pose
-    pc = estimate_pose_covariance(obs, mug.surface, _estimate_at(pose))
+    pc = estimate_pose_covariance(obs, mug.surface, _estimate_at(pose), model_std_px=0.0)
     assert pc.n_clipped == 0
     prob, n_eff = build_likelihood(obs, mug.surface, pose)
     cen = prob.centroid.numpy()
@@ -225,6 +265,8 @@ def test_covariance_always_finite_symmetric_positive_definite(mug):
         pose_covariance(c.obs, mug.surface, res, method="laplace")
     with pytest.raises(ConfigError):
         pose_covariance(c.obs, mug.surface, res, min_std_px=0.0)
+    with pytest.raises(ConfigError):
+        pose_covariance(c.obs, mug.surface, res, model_std_px=-1.0)
 
 
 # ------------------------------------------------------------------ distinct hypotheses
