@@ -21,4 +21,22 @@ def test_degenerate_poses_cover_no_pixel(fn):
     assert idx.shape == (4, 64 * 64)
     assert (idx[0] >= 0).any()          # the valid pose covers pixels
     assert (idx[1] == -1).all()         # NaN pose: nothing
+    assert (idx[3] == -1).all()         # infinitely far: nothing
     assert int(idx.max()) < points.shape[0]
+    # camera inside the point cloud: only points in front of it are drawn
+    inside = idx[2][idx[2] >= 0]
+    assert inside.numel() > 0 and bool((points[inside, 2] > 0).all())
+    # the valid pose: every pixel a point projects to is covered, by the nearest of them (up to
+    # the depth quantisation of zbuffer_indices), and no other pixel is
+    x = points @ R[0].T + t[0]
+    uv = x @ K.T
+    u = torch.round(uv[:, 0] / uv[:, 2]).long()
+    v = torch.round(uv[:, 1] / uv[:, 2]).long()
+    inside_img = (u >= 0) & (u < 64) & (v >= 0) & (v < 64)
+    pix = (v * 64 + u)[inside_img]
+    z = x[inside_img, 2]
+    expected = torch.full((64 * 64,), math.inf).scatter_reduce(0, pix, z, "amin")
+    hit = idx[0] >= 0
+    assert torch.equal(hit, torch.isfinite(expected))
+    chosen = x[idx[0][hit], 2]
+    assert bool((chosen - expected[hit] <= 2 * 25 * math.sqrt(3) / 32766 + 1e-4).all())
