@@ -229,16 +229,21 @@ def import_authors_state_dict(state_dict: Mapping[str, torch.Tensor], hparams: M
     """Build a SurfEmbModel holding the authors' tensors.
 
     Args:
-        state_dict: the authors' state dict (SPEC §2 layout).
-        hparams: their hyper-parameters (``n_objs``, ``emb_dim``, ``separate_decoders``, ...).
+        state_dict: the authors' state dict (SPEC §2 layout), name -> tensor.
+        hparams: their hyper-parameters (``n_objs``, ``emb_dim``, ``separate_decoders``, ...);
+            ``emb_dim`` and ``n_objs`` are checked against the tensors (a missing one is taken
+            from them, with a warning).
         obj_ids: the object ids, in the authors' object-index order (sorted dataset ids).
+        where: the file, for messages.
 
     Returns:
         (model in eval mode, float32, report).
 
     Raises:
-        CheckpointError: wrong number of ids, unknown or missing tensors, duplicates that differ,
-            or shapes that do not fit.
+        CheckpointError: wrong number of ids; unknown or missing tensors (the encoder's ``fc``
+            and every duplicate of the encoder included) or duplicates that differ, with the
+            count and the first names; ``emb_dim`` / ``n_objs`` hyper-parameters that disagree
+            with the tensors; shapes that do not fit.
     """
     obj_ids = [int(i) for i in obj_ids]
     arch, n_objs = _arch_from_authors(state_dict, hparams, where)
