@@ -2,8 +2,8 @@
 # embedded checkpoint:  surfemb_node --ros-args --params-file config/surfemb_node.yaml
 # Every parameter, its range and meaning: docs/node.md (generated from surfemb_ros/params.py).
 # Parameters not listed here keep their defaults (the core's EstimatorConfig defaults for
-# estimator.*).
-surfemb_node:
+# estimator.*). The key "/**/surfemb_node" matches a node named surfemb_node in any namespace.
+/**/surfemb_node:
   ros__parameters:
     autostart: true              # configure + activate at start-up (no lifecycle manager needed)
     objects_file: ""             # "" = config/objects_demo.yaml (the embedded demo objects)

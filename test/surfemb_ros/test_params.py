@@ -84,7 +84,7 @@ def test_shipped_params_file_names_declared_parameters():
     import yaml
 
     doc = yaml.safe_load((REPO / "config" / "surfemb_node.yaml").read_text())
-    values = doc["surfemb_node"]["ros__parameters"]
+    values = doc["/**/surfemb_node"]["ros__parameters"]
     names = {s.name for s in P.all_specs()}
     assert set(values) <= names, set(values) - names
     assert values["autostart"] is True and values["objects_file"] == ""
