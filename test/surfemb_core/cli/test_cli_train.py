@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -47,11 +46,11 @@ def test_out_is_a_file(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("toy_cli")
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import train_bop_fixture as f; "
-            "f.write_toy_bop(sys.argv[2], n_scenes=1, n_images=2, size=128)")
-    subprocess.run([sys.executable, "-c", code, str(FIXTURES), str(root)], check=True)
-    return root
+    sys.path.insert(0, str(FIXTURES))
+    from train_bop_fixture import write_toy_bop  # the training tests' tiny BOP folder
+
+    # written in this process: the run below uses no DataLoader workers (no fork after GL)
+    return write_toy_bop(tmp_path_factory.mktemp("toy_cli"), n_scenes=1, n_images=2, size=128)
 
 
 def test_tiny_run_prints_strict_json_and_writes_config(toy, tmp_path, capsys):

@@ -122,13 +122,11 @@ def fixture(tmp_path_factory):
     for im_id, gts, ests in _scenes(diam):
         depths = [raycast_depth(meshes[o].vertices, meshes[o].faces, R, t, K, W, H)
                   for o, R, t in gts]
-        stack = np.stack([np.where(d > 0, d, np.inf) for d in depths])
+        layers = list(depths)
         if im_id == 1:  # an occluding plane over the left quarter, 400 mm away
-            plane = np.full((H, W), np.inf)
-            plane[:, : W // 4] = 400.0
-            stack = np.concatenate([stack, plane[None]])
-        scene_depth = stack.min(axis=0)
-        scene_depth[~np.isfinite(scene_depth)] = 0.0
+            layers.append(np.where(np.arange(W)[None, :] < W // 4, 400.0, 0.0) + np.zeros((H, 1)))
+        scene_depth = np.min([np.where(d > 0, d, np.inf) for d in layers], axis=0)
+        scene_depth = np.where(np.isfinite(scene_depth), scene_depth, 0.0)
         bio.write_depth(bio.depth_path(scene, im_id), scene_depth, DEPTH_SCALE)
         cams[im_id] = bio.SceneCamera(K=K, depth_scale=DEPTH_SCALE)
         gt_json[im_id], gt_info[im_id] = [], []
