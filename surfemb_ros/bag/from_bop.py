@@ -215,6 +215,7 @@ def bop_to_bag(cfg: FromBopConfig, progress: bool = False) -> FromBopSummary:
                 items = [(g.obj_id, g.pose, float(i.visib_fract)) for g, i in zip(gts, infos)]
                 w.write(topics.ground_truth,
                         ground_truth_to_detection3d_array(items, header, objects), stamp)
+            w.flush()  # one MCAP chunk per frame: a killed run leaves whole frames
         counts = dict(w.counts)
     return FromBopSummary(cfg.out, len(images), counts, bool(topics.ground_truth), depth_enc,
                           time.perf_counter() - t0)

@@ -120,6 +120,11 @@ class BagWriter:
                                f"and as {msgtype}")
             return
         text, digest = schema if schema is not None else bag_types.schema(msgtype)
+        if not digest:  # a copied channel without a recorded hash (a bare MCAP file)
+            try:
+                digest = bag_types.schema(msgtype)[1]
+            except bag_types.UnknownMessageType:
+                digest = "RIHS01_" + "0" * 64
         profile = qos_profile(qos) if isinstance(qos, str) else qos
         self._conns[topic] = self._writer.add_connection(
             topic, msgtype, msgdef=text, rihs01=digest, offered_qos_profiles=[profile])

@@ -240,7 +240,7 @@ def _prepare_output(cfg: ReplayConfig, fs: FrameSet, detections_topic: str):
             if not writer.has_topic(m.topic):
                 info = old_topics[m.topic]
                 writer.add_topic(m.topic, m.msgtype, schema=info.schema
-                                 if info.schema[1] else None)
+                                 if info.schema[0] else None)
             writer.write(m.topic, m.data, m.log_time_ns)
         writer.flush()
     except BaseException:
