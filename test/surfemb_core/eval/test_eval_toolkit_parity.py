@@ -1,11 +1,12 @@
 """The BOP19 evaluation against figures computed once by the official BOP toolkit.
 
-The fixture (``toolkit_parity/``) is a BOP test split in the toolkit's ``lmo`` layout with three
-640 x 480 images, three objects each (the demo's mug, drill and rotationally symmetric can; one image
-with an occluding plane), depth rendered by the toolkit's own renderer, and one perturbed estimate per
-instance (one of them off by exactly 0.15 x diameter, where the toolkit's ``np.arange`` thresholds
-and rounded ones disagree). ``reference.json`` holds ``eval_bop19_pose.py``'s scores on it;
-``toolkit_parity/make_reference.py`` says how it was made.
+The fixture (``toolkit_parity/``) is a BOP test split in the toolkit's ``lmo`` layout with
+three 640 x 480 images, three objects each (the demo's mug, drill and rotationally symmetric
+can; one image with an occluding plane), depth rendered by the toolkit's own renderer, and one
+perturbed estimate per instance, with errors that straddle the thresholds. ``reference.json``
+holds ``eval_bop19_pose.py``'s scores on it; ``toolkit_parity/make_reference.py`` says how it
+was made. Before the VSD renders moved to the toolkit's pixel centres, AR_VSD here was 0.3933
+against the toolkit's 0.3911.
 """
 
 from __future__ import annotations

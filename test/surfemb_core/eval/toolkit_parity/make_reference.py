@@ -1,17 +1,18 @@
-"""Make the BOP-toolkit parity fixture: a tiny BOP test split, a results CSV, and the official scores.
+"""Make the BOP-toolkit parity fixture: a tiny BOP test split, results, and the official scores.
 
-This is run once, by hand, outside the project's venv, in a Python that has the official BOP toolkit
-(``bop_toolkit_lib``) and its renderer dependencies (vispy, PyOpenGL, pypng, imageio, scipy,
-scikit-image). It writes, next to this file:
+This is run once, by hand, outside the project's venv, in a Python that has the official BOP
+toolkit (``bop_toolkit_lib``) and its renderer dependencies (vispy, PyOpenGL, pypng, imageio,
+scipy, scikit-image). It writes, next to this file:
 
-- ``data/lmo/``: a BOP dataset laid out as the toolkit's ``lmo`` (the toolkit only evaluates data sets
-  it knows by name; the fixture borrows lmo's name, object ids, 640 x 480 image size and test scene 2):
-  ``models_eval/`` (the project's demo meshes, ids mapped 1 -> 1, 2 -> 5, 3 -> 6),
+- ``data/lmo/``: a BOP dataset laid out as the toolkit's ``lmo`` (the toolkit only evaluates data
+  sets it knows by name; the fixture borrows lmo's name, object ids, 640 x 480 image size and test
+  scene 2): ``models_eval/`` (the project's demo meshes, ids mapped 1 -> 1, 2 -> 5, 3 -> 6),
   ``test/000002/{depth/*.png, scene_camera.json, scene_gt.json, scene_gt_info.json}``,
   ``test_targets_bop19.json``. The depth images are rendered by the toolkit's own renderer at the
   ground-truth poses, composited, with an occluding plane in one image.
-- ``results/surfemb_lmo-test.csv``: perturbed estimates (rotation and translation errors that straddle
-  the thresholds, among them a translation error of exactly 0.15 x diameter).
+- ``results/surfemb_lmo-test.csv``: perturbed estimates (rotation and translation errors that
+  straddle the thresholds, among them translation errors of 0.15 x diameter; the search for one
+  whose MSSD lands in [0.15, 0.15000000000000002) found none on these poses).
 - ``reference.json``: the official ``eval_bop19_pose.py`` scores (AR, AR_VSD, AR_MSSD, AR_MSPD and
   the recall per threshold), and the toolkit commit they came from.
 
@@ -91,8 +92,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--toolkit", type=Path, required=True, help="bop_toolkit checkout")
     ap.add_argument("--models", type=Path, required=True,
-                    help="the demo meshes re-saved as plain ASCII PLY (vertices and triangles only, "
-                         "same order; the toolkit's PLY reader refuses extra face properties)")
+                    help="the demo meshes re-saved as plain ASCII PLY (vertices and triangles "
+                         "only, same order; the toolkit's PLY reader refuses extra properties)")
     ap.add_argument("--commit", default="", help="toolkit commit, when TOOLKIT is no git checkout")
     args = ap.parse_args()
     sys.path.insert(0, str(args.toolkit))
