@@ -191,17 +191,21 @@ def _reference(fixture, fractions=BOP19_FRACTIONS):
         return {g: mspd(e["R"], e["t"], Rg, tg_, K, pts, syms[e["obj_id"]]) * 640.0 / W
                 for g, (Rg, tg_) in gts_of(e).items()}
 
+    vsd_memo: dict = {}
+
     def err_vsd(e, tau_idx):
         o, d = e["obj_id"], diam[e["obj_id"]]
-        out = {}
-        for g, (_, tg_) in gts_of(e).items():
-            if not overlapping_sphere_projections(0.5 * d, e["t"], tg_):
-                out[g] = 1.0
-                continue
-            errs = vsd_from_depth(renders[(e["im_id"], e["k"])], renders[(e["im_id"], o, "gt")],
-                                  depth_test[e["im_id"]], K, VSD_DELTA, fractions, d)
-            out[g] = errs[tau_idx]
-        return out
+        key = (e["im_id"], e["k"])
+        if key not in vsd_memo:  # every tau at once, as the toolkit's vsd() returns them
+            vsd_memo[key] = {}
+            for g, (_, tg_) in gts_of(e).items():
+                if not overlapping_sphere_projections(0.5 * d, e["t"], tg_):
+                    vsd_memo[key][g] = [1.0] * len(fractions)
+                    continue
+                vsd_memo[key][g] = vsd_from_depth(
+                    renders[key], renders[(e["im_id"], o, "gt")], depth_test[e["im_id"]], K,
+                    VSD_DELTA, fractions, d)
+        return {g: errs[tau_idx] for g, errs in vsd_memo[key].items()}
 
     rec = {"mssd": recall_curve(tg, ests, err_mssd, fractions),
            "mssd_errors": [err_mssd(e) for e in ests],
