@@ -112,3 +112,12 @@ def test_python_api_examples_run(readme_namespace):
     assert len(ns["results"]) == 2
     assert ns["cov"].shape == (6, 6) and np.all(np.isfinite(ns["cov"]))
     assert ns["crop"].obs is not None                       # the synthetic oracle crop
+
+
+@pytest.mark.parametrize("module", ["surfemb_core.io", "surfemb_core.geometry.rotations"])
+def test_docstring_examples(module):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
