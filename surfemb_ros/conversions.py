@@ -37,7 +37,6 @@ from geometry_msgs.msg import (
     TransformStamped,
     Vector3,
 )
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 from vision_msgs.msg import (
@@ -328,8 +327,41 @@ def detections2d_to_msg(
 
 # --------------------------------------------------------------------------- poses
 def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()  # x, y, z, w
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method).
+
+    Written out instead of ``scipy.spatial.transform.Rotation`` (about 100 x faster per call,
+    which matters at the per-instance rate of the node's outputs).
+    """
+    m = np.asarray(R, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
+        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
+        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
     return -q if q[3] < 0 else q
+
+
+def _quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """(3, 3) rotation of a quaternion (normalised first)."""
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not n > 0 or not math.isfinite(n):
+        raise MessageError(f"quaternion ({x}, {y}, {z}, {w}) is zero or non-finite")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
 
 
 def pose_to_msg(pose: CorePose) -> Pose:
@@ -347,7 +379,7 @@ def pose_to_msg(pose: CorePose) -> Pose:
 def msg_to_pose(msg: Pose) -> CorePose:
     """A ``geometry_msgs/Pose`` (metres) as a core ``Pose`` (mm)."""
     o, p = msg.orientation, msg.position
-    R = Rotation.from_quat([o.x, o.y, o.z, o.w]).as_matrix()
+    R = _quat_to_matrix(o.x, o.y, o.z, o.w)
     return CorePose(R, np.array([p.x, p.y, p.z]) * MM_PER_M)
 
 
@@ -382,14 +414,25 @@ def _alt_pose_score(alt) -> tuple[CorePose, float] | None:
     return pose, float(score)
 
 
+_EXTENTS: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def mesh_extents(obj) -> tuple[np.ndarray, np.ndarray]:
+    """(min (3,), max (3,)) of a mesh's vertices, mm, object frame (cached per mesh hash)."""
+    key = (int(obj.obj_id), str(getattr(obj, "mesh_hash", id(obj))))
+    if key not in _EXTENTS:
+        v = np.asarray(obj.mesh.vertices, dtype=np.float64)
+        _EXTENTS[key] = (v.min(axis=0), v.max(axis=0))
+    return _EXTENTS[key]
+
+
 def _bbox3d(obj, pose: CorePose) -> BoundingBox3D:
     """Mesh-aligned bounding box at ``pose``: centre pose and size, metres."""
     box = BoundingBox3D()
     if obj is None:
         box.center = pose_to_msg(pose)
         return box
-    v = np.asarray(obj.mesh.vertices, dtype=np.float64)
-    lo, hi = v.min(axis=0), v.max(axis=0)
+    lo, hi = mesh_extents(obj)
     c_obj = (lo + hi) / 2.0
     box.center = pose_to_msg(CorePose(pose.R_cam_obj, pose.R_cam_obj @ c_obj + pose.t_cam_obj))
     size = (hi - lo) / MM_PER_M

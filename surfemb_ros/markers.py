@@ -11,6 +11,7 @@ grey. The node draws it only while ``~/debug/overlay`` has a subscriber.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -28,6 +29,11 @@ _SCALE_TO_M = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 #: RGB colours of the objects, cycled by obj_id
 PALETTE = ((0, 200, 83), (41, 121, 255), (255, 145, 0), (213, 0, 249), (0, 184, 212),
            (255, 214, 0))
+
+
+@functools.lru_cache(maxsize=256)
+def _uri(path: str) -> str:
+    return Path(path).resolve().as_uri()
 
 
 def colour(obj_id: int) -> tuple[int, int, int]:
@@ -57,7 +63,7 @@ def markers(
         mesh = meshes.get(oid)
         if mesh is not None:
             m.type = Marker.MESH_RESOURCE
-            m.mesh_resource = Path(mesh[0]).resolve().as_uri()
+            m.mesh_resource = _uri(str(mesh[0]))
             s = _SCALE_TO_M.get(mesh[1], 1e-3)
             m.scale = Vector3(x=s, y=s, z=s)
         else:

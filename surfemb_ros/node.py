@@ -96,7 +96,10 @@ class SurfEmbNode(LifecycleNode):
         warning_counts: warning kind -> how often it happened (also logged, throttled).
         last_result: the last frame's ``FrameResult`` (None before the first).
         last_latency_s: the last frame's latency, last message in -> outputs published.
-        latencies: (stamp ns, latency s, core s) of the last 100,000 frames.
+        latencies: (stamp ns, latency s, core s, node stages) of the last 100,000 frames;
+            node stages: ``handoff`` (last input message -> inference thread), ``convert``
+            (messages -> FrameInput), ``core`` (``FramePipeline.process``), ``outputs``
+            (messages built and published), seconds.
     """
 
     def __init__(
@@ -118,6 +121,7 @@ class SurfEmbNode(LifecycleNode):
         self._warn_suppressed: Counter = Counter()
         self.last_result = None
         self.last_latency_s: float | None = None
+        self.last_overhead: dict[str, float] = {}
         self.latencies: deque = deque(maxlen=100_000)
         self._last_failures: dict[str, str] = {}
         self._last_diag = -1e9
@@ -389,7 +393,7 @@ class SurfEmbNode(LifecycleNode):
                 self._busy = True
             try:
                 self._apply_pending()
-                self._process(frame, t_in)
+                self._process(frame, t_in, time.perf_counter())
             except Exception as err:  # never let one frame end the thread
                 self.counters["errors"] += 1
                 self._warn("error", f"frame {frame.stamp_ns} failed: {type(err).__name__}: "
@@ -471,10 +475,11 @@ class SurfEmbNode(LifecycleNode):
         return {oid: pose for oid, (t, pose) in self._last_poses.items()
                 if 0 <= stamp - t <= max_age}
 
-    def _process(self, f: SyncedFrame, t_in: float) -> None:
+    def _process(self, f: SyncedFrame, t_in: float, t_start: float | None = None) -> None:
         pipe = self.pipeline
         if pipe is None:
             return
+        t_start = time.perf_counter() if t_start is None else t_start
         frame = self._frame_input(f)
         self.counters["frames_received"] += 1
         if frame is None:
@@ -482,7 +487,9 @@ class SurfEmbNode(LifecycleNode):
             return
         header = f.image.header
         st = header.stamp
+        t_conv = time.perf_counter()
         res = pipe.process(frame, (self._p("seed"), st.sec, st.nanosec), self._priors(f.stamp_ns))
+        t_core = time.perf_counter()
         names = {oid: o.name for oid, o in pipe.objects.items()}
         failures = {}
         for inst in res.instances:
@@ -493,11 +500,15 @@ class SurfEmbNode(LifecycleNode):
                 self._warn("no_pose", f"detections: detection '{d.det_id}' of "
                                       f"{names.get(d.obj_id, d.obj_id)}: {inst.failure}")
         self._publish(res, header, frame, names)
-        latency = time.perf_counter() - t_in
+        t_end = time.perf_counter()
+        latency = t_end - t_in
+        self.last_overhead = {"handoff": t_start - t_in, "convert": t_conv - t_start,
+                              "core": t_core - t_conv, "outputs": t_end - t_core}
         self.counters["frames_processed"] += 1
         self.last_result = res
         self.last_latency_s = latency
-        self.latencies.append((f.stamp_ns, latency, res.timings.get("total", 0.0)))
+        self.latencies.append((f.stamp_ns, latency, res.timings.get("total", 0.0),
+                               dict(self.last_overhead)))
         self._last_failures = failures
         best: dict[int, object] = {}
         for inst in res.instances:
@@ -564,7 +575,9 @@ class SurfEmbNode(LifecycleNode):
         pub.publish(node_diagnostics(
             self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
             getattr(pipe, "device", "cpu"), self._state, self.last_latency_s,
-            res.timings if res is not None else {}, counters, self._last_failures,
+            {**(res.timings if res is not None else {}),
+             **{f"node_{k}": v for k, v in self.last_overhead.items()}},
+            counters, self._last_failures,
             pipe.load_errors if pipe is not None else {}))
 
 

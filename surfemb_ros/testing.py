@@ -134,6 +134,8 @@ class NodeGraph:
         parameters: parameter overrides of the node (name -> value).
         node_name: the node's name.
         input_reliable: publish the inputs with reliable QoS (else best effort).
+        executor_threads: threads of the executor (1: a single-threaded executor, as the
+            console script uses).
 
     Attributes:
         node: the ``SurfEmbNode``.
@@ -143,7 +145,8 @@ class NodeGraph:
 
     def __init__(self, pipeline_factory: Callable, parameters: Mapping | None = None,
                  node_name: str = "surfemb_node", input_reliable: bool = True,
-                 pose_topics: tuple[str, ...] = (), namespace: str = ""):
+                 pose_topics: tuple[str, ...] = (), namespace: str = "",
+                 executor_threads: int = 3):
         check_environment()
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
@@ -163,7 +166,13 @@ class NodeGraph:
         self.received: dict[str, list] = defaultdict(list)
         self._lock = threading.Lock()
         self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics)
-        self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
+        if executor_threads > 1:
+            self.executor = MultiThreadedExecutor(num_threads=executor_threads,
+                                                  context=self.context)
+        else:
+            from rclpy.executors import SingleThreadedExecutor
+
+            self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.driver)
         self._stop = False

@@ -131,6 +131,7 @@ class ReplaySummary:
     table: str | None = None
     files: dict[str, Path] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    report: object | None = None
 
     @property
     def fps(self) -> float:
@@ -362,8 +363,8 @@ def replay_bag(cfg: ReplayConfig, pipeline_factory: Callable | None = None,
         f"{summary.dropped} dropped, {summary.poses} poses, "
         f"{summary.fps:.2f} frames/s")
     if cfg.evaluate and fs.has_ground_truth:
-        ev, table = evaluate_replay(fs, rows, settings, cfg.bag)
-        summary.eval, summary.table = ev, table
+        ev, table, summary.report = evaluate_replay(fs, rows, settings, cfg.bag)
+        summary.eval, summary.table = {k: v for k, v in ev.items() if k != "curves"}, table
         (cfg.out / "eval.json").write_text(json.dumps(ev, indent=2) + "\n")
         summary.files["eval"] = cfg.out / "eval.json"
         say(table)
@@ -372,11 +373,11 @@ def replay_bag(cfg: ReplayConfig, pipeline_factory: Callable | None = None,
     return summary
 
 
-def evaluate_replay(fs: FrameSet, rows: list, settings, bag_path) -> tuple[dict, str]:
+def evaluate_replay(fs: FrameSet, rows: list, settings, bag_path) -> tuple[dict, str, object]:
     """The core's BOP19 evaluation of the replay's rows against the bag's ground truth.
 
     Returns:
-        (``EvalReport.to_dict()`` without curves plus counts, the printed table).
+        (``EvalReport.to_dict()`` plus counts, the printed table, the ``EvalReport``).
     """
     from surfemb_core.eval.evaluate import EvalConfig, evaluate_results, targets_from_gt
     from surfemb_ros.bag.evaluation import BagGroundTruth
@@ -394,7 +395,7 @@ def evaluate_replay(fs: FrameSet, rows: list, settings, bag_path) -> tuple[dict,
     metrics = ("vsd", "mssd", "mspd", "add_s") if fs.has_depth else ("mssd", "mspd", "add_s")
     report = evaluate_results(gt, objects, rows, targets, EvalConfig(metrics=metrics),
                               renderer)
-    ev = {k: v for k, v in report.to_dict().items() if k != "curves"}
+    ev = report.to_dict()
     ev.update({"bag": str(bag_path), "frames": len(fs.frames), "depth": fs.has_depth,
                "ground_truth_warnings": gt.warnings[:20]})
-    return ev, report.table()
+    return ev, report.table(), report

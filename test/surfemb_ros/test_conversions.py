@@ -143,6 +143,21 @@ def test_pose_in_metres_and_quaternion_round_trip():
     np.testing.assert_allclose(back.t_cam_obj, p.t_cam_obj, atol=1e-9)
 
 
+def test_quaternions_match_scipy_on_random_and_edge_rotations():
+    from scipy.spatial.transform import Rotation
+
+    Rs = list(Rotation.random(200, random_state=3).as_matrix())
+    Rs += [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
+    for R in Rs:
+        q = cv._quat_xyzw(R)
+        ref = Rotation.from_matrix(R).as_quat()
+        ref = -ref if ref[3] < 0 else ref
+        assert np.allclose(q, ref, atol=1e-9) or (abs(q[3]) < 1e-9 and np.allclose(q, -ref))
+        np.testing.assert_allclose(cv._quat_to_matrix(*q), R, atol=1e-9)
+    with pytest.raises(cv.MessageError):
+        cv._quat_to_matrix(0.0, 0.0, 0.0, 0.0)
+
+
 def test_covariance_is_converted_to_metres():
     cov = np.diag([4.0, 9.0, 16.0, 0.01, 0.02, 0.03])  # mm^2, rad^2
     cov[0, 3] = cov[3, 0] = 0.5  # mm rad

@@ -1,0 +1,255 @@
+"""Benchmark of surfemb_node over DDS: latency, node overhead, and a soak run.
+
+Default run: frames with 1 and with 10 detections are published by a driver node to a running
+``surfemb_node`` (same process, one rclpy context, loopback DDS), one frame at a time (each
+waits for its ``~/detections``). Per frame:
+
+* latency = ``~/detections`` received by the driver - frame published by the driver;
+* core = ``FramePipeline.process`` wall time inside the node (``FrameResult.timings``);
+* overhead = latency - core: DDS in and out, synchronisation, message conversion, outputs
+  (detections, poses, pose topics, markers, /tf, /diagnostics; the overlay is not drawn since
+  nobody subscribes).
+
+The pipeline is the oracle test seam (``surfemb_ros.testing.OracleFactory``: no trained network,
+so the core's time is the estimator's), small crops and a cheap estimator setting.
+
+``--soak``: ``--frames`` (10,000) frames at ``--rate`` Hz (30) with 1 detection and a cheaper
+setting; the node serves the newest frame (the others are dropped, as designed). Reports the
+node process's RSS growth after a warm-up and the drift of the latency (median of the last
+10 % of served frames - median of the first 10 %).
+
+The last line of output is JSON. Usage::
+
+    python -m benchmarks.node [--repeats 10] [--out FILE]
+    nice -n 19 python -m benchmarks.node --soak [--frames 10000] [--rate 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 90 + 10))
+
+import numpy as np  # noqa: E402
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _loadavg() -> list[float]:
+    return [float(x) for x in open("/proc/loadavg").read().split()[:3]]
+
+
+def _truth():
+    from scipy.spatial.transform import Rotation
+
+    from surfemb_core.geometry.pose import Pose
+
+    def R(*a):
+        return Rotation.from_euler("xyz", a).as_matrix()
+
+    return {1: Pose(R(0.3, 0.2, 0.1), [-60.0, 5.0, 650.0]),
+            2: Pose(R(1.2, 0.3, -0.4), [10.0, 40.0, 800.0]),
+            3: Pose(R(0.5, -0.2, 0.1), [60.0, -30.0, 700.0])}
+
+
+K = np.array([[420.0, 0.0, 128.0], [0.0, 420.0, 96.0], [0.0, 0.0, 1.0]])
+W, H = 256, 192
+
+BENCH_PARAMS = {
+    "crop_res": 64, "top_k": 2, "covariance": True, "max_instances_per_class": 10,
+    "estimator.n_samples": 400, "estimator.max_scored": 80, "estimator.sampling_chunk": 200,
+    "estimator.refine_max_iter": 8, "estimator.min_score_points": 400,
+    "estimator.refine_max_points": 1000, "estimator.refine_norm_keys": 512,
+    "estimator.background_norm_keys": 512, "require_depth": True, "diagnostics_period": 1.0,
+}
+SOAK_PARAMS = dict(BENCH_PARAMS, **{
+    "crop_res": 32, "top_k": 0, "covariance": False, "estimator.n_samples": 100,
+    "estimator.max_scored": 20, "estimator.sampling_chunk": 100, "estimator.refine_max_iter": 3,
+    "estimator.min_score_points": 100, "estimator.refine_max_points": 200,
+    "estimator.refine_norm_keys": 128, "estimator.background_norm_keys": 128,
+    "estimator.downsample": 2, "sync_queue_size": 5, "warn_throttle": 60.0,
+})
+
+
+def _frames(objects, n_dets: int):
+    """A rendered frame of the three demo objects with ``n_dets`` detections."""
+    from dataclasses import replace
+
+    from surfemb_core.pipeline import BoxDetection, synthetic_frame
+
+    fr, _ = synthetic_frame(objects, _truth(), K, W, H)
+    dets = list(fr.detections)
+    out = []
+    for i in range(n_dets):
+        d = dets[i % len(dets)]
+        j = i // len(dets)  # repeated instances: the box shifted by a pixel or two
+        out.append(BoxDetection(d.obj_id, d.box_xyxy + [j, -j, j, -j], d.score, f"det{i}"))
+    return replace(fr, detections=tuple(out))
+
+
+def _graph(params):
+    from surfemb_ros.testing import NodeGraph, OracleFactory
+
+    # one executor thread, as the console script spins (inference has its own thread)
+    g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor_threads=1)
+    assert g.change_state(label="configure").success, "configure failed"
+    assert g.change_state(label="activate").success, "activate failed"
+    assert g.wait_connected(), "driver and node did not connect"
+    return g
+
+
+def _stamp(msgs, sec: int, nanosec: int = 0) -> None:
+    for _, m in msgs.all():
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
+
+
+def latency(repeats: int, counts=(1, 10)) -> dict:
+    from surfemb_ros.testing import frame_messages
+
+    g = _graph(BENCH_PARAMS)
+    out = {}
+    try:
+        objects = g.node.pipeline.objects
+        sec = 100
+        for n in counts:
+            msgs = frame_messages(_frames(objects, n), sec)
+            lat, core, stages = [], [], []
+            for r in range(repeats + 1):  # the first is a warm-up
+                sec += 1
+                _stamp(msgs, sec)
+                k = g.count("detections")
+                t_pub = g.publish(msgs)
+                assert g.wait_for(lambda k=k: g.count("detections") > k, 300, poll=0.0005)
+                t_recv = g.received["detections"][-1][0]
+                assert g.wait_for(lambda s=sec: g.node.latencies and
+                                  g.node.latencies[-1][0] == s * 10**9, 10, poll=0.0005)
+                _, node_lat, c, st = g.node.latencies[-1]
+                if r > 0:
+                    lat.append(t_recv - t_pub)
+                    core.append(c)
+                    stages.append(dict(st, node_total=node_lat))
+            lat_ms, core_ms = 1e3 * np.array(lat), 1e3 * np.array(core)
+            ovh = lat_ms - core_ms
+            out[str(n)] = {
+                "latency_ms_median": round(float(np.median(lat_ms)), 2),
+                "latency_ms_p90": round(float(np.percentile(lat_ms, 90)), 2),
+                "core_ms_median": round(float(np.median(core_ms)), 2),
+                "overhead_ms_median": round(float(np.median(ovh)), 2),
+                "overhead_ms_p90": round(float(np.percentile(ovh, 90)), 2),
+                "overhead_ms_min": round(float(np.min(ovh)), 2),
+                "node_internal_overhead_ms_median": round(float(np.median(
+                    [1e3 * (s["node_total"] - c) for s, c in zip(stages, core)])), 2),
+                "node_stage_ms_median": {k: round(1e3 * float(np.median([s[k] for s in stages])),
+                                                  2) for k in stages[0]},
+                "poses_per_frame": len(g.messages("detections")[-1].detections),
+                "repeats": repeats,
+            }
+            print(f"{n:2d} detection(s): latency {out[str(n)]['latency_ms_median']:.1f} ms "
+                  f"(p90 {out[str(n)]['latency_ms_p90']:.1f}), core "
+                  f"{out[str(n)]['core_ms_median']:.1f} ms, overhead "
+                  f"{out[str(n)]['overhead_ms_median']:.2f} ms (p90 "
+                  f"{out[str(n)]['overhead_ms_p90']:.2f}); inside the node "
+                  f"{out[str(n)]['node_internal_overhead_ms_median']:.2f} ms "
+                  f"{out[str(n)]['node_stage_ms_median']}", flush=True)
+    finally:
+        g.close()
+    return out
+
+
+def soak(frames: int, rate: float, warmup: int) -> dict:
+    from surfemb_ros.testing import frame_messages
+
+    g = _graph(SOAK_PARAMS)
+    try:
+        objects = g.node.pipeline.objects
+        base = [frame_messages(_frames(objects, 1), 0) for _ in range(1)]
+        t0 = time.perf_counter()
+        rss0 = None
+        samples = []
+        for i in range(frames):
+            target = t0 + i / rate
+            now = time.perf_counter()
+            if target > now:
+                time.sleep(target - now)
+            m = base[i % len(base)]
+            _stamp(m, 1000 + i // 1000, (i % 1000) * 1_000_000)
+            g.publish(m)
+            if i == warmup:
+                rss0 = _rss_mb()
+            if i % 500 == 0:
+                samples.append((i, round(_rss_mb(), 1)))
+                print(f"frame {i}: RSS {samples[-1][1]:.1f} MB, served "
+                      f"{g.node.counters['frames_processed']}, dropped "
+                      f"{g.node.counters['frames_dropped']}", flush=True)
+        g.wait_for(g.node.idle, 60)
+        wall = time.perf_counter() - t0
+        rss1 = _rss_mb()
+        lat = [x[1] for x in g.node.latencies]
+        n10 = max(1, len(lat) // 10)
+        first, last = np.median(lat[:n10]) * 1e3, np.median(lat[-n10:]) * 1e3
+        c = g.node.counters
+        return {
+            "frames_published": frames,
+            "rate_hz": rate,
+            "wall_s": round(wall, 1),
+            "frames_received_by_node": int(c["received_image"]),
+            "frames_served": int(c["frames_processed"]),
+            "frames_dropped_newest_wins": int(c["frames_dropped"]),
+            "frames_skipped": int(c["frames_skipped"]),
+            "errors": int(c["errors"]),
+            "rss_mb_after_warmup": round(rss0, 1),
+            "rss_mb_end": round(rss1, 1),
+            "rss_growth_mb": round(rss1 - rss0, 1),
+            "rss_samples": samples,
+            "latency_ms_first_10pct": round(float(first), 2),
+            "latency_ms_last_10pct": round(float(last), 2),
+            "latency_drift_ms": round(float(last - first), 2),
+        }
+    finally:
+        g.close()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=10, help="frames per detection count")
+    ap.add_argument("--dets", default="1,10", help="detection counts, comma-separated")
+    ap.add_argument("--soak", action="store_true", help="the soak run instead")
+    ap.add_argument("--frames", type=int, default=10_000, help="soak: frames to publish")
+    ap.add_argument("--rate", type=float, default=30.0, help="soak: publishing rate, Hz")
+    ap.add_argument("--warmup", type=int, default=300, help="soak: frames before the RSS base")
+    ap.add_argument("--out", help="also write the JSON here")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    load0 = _loadavg()
+    t = time.perf_counter()
+    if args.soak:
+        res = {"mode": "soak", **soak(args.frames, args.rate, min(args.warmup, args.frames - 1))}
+    else:
+        counts = tuple(int(x) for x in args.dets.split(","))
+        res = {"mode": "latency", "detections": latency(args.repeats, counts)}
+    res.update({"device": "cpu", "torch_threads": 1, "wall_s_total": round(
+        time.perf_counter() - t, 1), "loadavg_start": load0, "loadavg_end": _loadavg(),
+        "cpu_count": os.cpu_count()})
+    line = json.dumps(res)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(line + "\n")
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
