@@ -1,26 +1,31 @@
-"""The demo: the whole SurfEmb pipeline of the core on the embedded objects and checkpoint.
+"""The main job: held-out scenes -> a bag -> the ROS node over DDS -> metrics and pictures.
 
-:func:`run_demo` calls the project's Python APIs, in order:
+:func:`run_demo` calls the project's APIs, in order:
 
 1. **Held-out test scenes** (``surfemb_core.data.synth``): ``images`` synthetic 640 x 480 scenes
    of the demo objects (mug, power drill, can) with the generator's default settings, written
    as the BOP split ``OUT/data/test``. The seed must differ from the training data's
    (:data:`TRAIN_SEED`): a synthetic image depends only on (seed, scene, image), so another
    seed gives scenes the model has never seen. Images already there are not rendered again.
-2. **Inference** (``surfemb_core.eval.infer``): ground-truth visible boxes as the stand-in
-   detector, one 224 px crop per box, the query model (with the four-rotation TTA), the pose
-   estimator -> ``OUT/results.csv`` (BOP19 format, with per-image times). Always a fresh run,
-   so the file reflects the checkpoint used now.
-3. **Evaluation** (``surfemb_core.eval.evaluate``): AR_VSD, AR_MSSD, AR_MSPD, AR and ADD(-S)
-   -> ``OUT/eval.json`` and ``OUT/recall_curves.png``.
-4. **Pictures** (``surfemb_core.viz``): ``OUT/outlines.png``, a contact sheet of the images
-   with the estimated (green) and ground-truth (red) silhouette outlines; and
-   ``OUT/embeddings.png``, the crop, predicted mask, query image, keys at the ground-truth
-   pose and three correspondence distributions of the most visible instance of the first
-   image.
+2. **A bag** (``surfemb bag from-bop``, ``surfemb_ros.bag.from_bop``): the scenes as a rosbag2
+   bag (MCAP) ``OUT/scenes_bag``: colour, depth, camera info, the ground-truth visible boxes as
+   the stand-in detector's ``Detection2DArray`` and the ground truth, at ``rate_hz``.
+3. **Replay through the node** (``surfemb bag replay``, ``surfemb_ros.bag.replay``): the
+   bag's frames are published over DDS on loopback to the real ``surfemb_node`` (lifecycle
+   node, embedded checkpoint, parameters from this config) and its outputs recorded
+   (``offline=True``: the same per-frame path without DDS) -> ``OUT/results.csv`` (BOP19),
+   ``OUT/bag/`` (inputs + the node's detections, poses, markers, overlays, TF, diagnostics).
+   Always a fresh run, so the files reflect the checkpoint used now.
+4. **Evaluation** (``surfemb_core.eval.evaluate`` on the bag's ground truth): AR_VSD,
+   AR_MSSD, AR_MSPD, AR and ADD(-S) -> ``OUT/eval.json``, ``OUT/recall_curves.png``.
+5. **Pictures** (``surfemb_core.viz.demo_pictures``): ``OUT/outlines.png`` (estimated green,
+   ground truth red), ``OUT/embeddings.png`` (crop, mask, queries, keys, distributions of one
+   instance), and the node's overlay images from the output bag, ``OUT/overlays/*.png`` and
+   their contact sheet ``OUT/overlays.png``.
 
 ``surfemb demo`` (``surfemb_core.cli.demo``) is the command line; ``docs/demo.md`` explains the
-output.
+output. Steps 2-3 need the ROS layer (``surfemb_ros``, imported when they run; the core itself
+imports no ROS).
 """
 
 from __future__ import annotations
@@ -29,14 +34,15 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from surfemb_core.errors import CheckpointError, ConfigError, MissingFileError, SurfEmbError
+from surfemb_core.errors import CheckpointError, ConfigError, MissingFileError
+from surfemb_core.viz.demo_pictures import OUTLINE_OK_MSSD  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +50,6 @@ log = logging.getLogger(__name__)
 TRAIN_SEED = 0
 #: split folder of the demo's test scenes
 DEMO_SPLIT = "test"
-#: estimates count as "within" on the outline sheet when MSSD < this x diameter
-OUTLINE_OK_MSSD = 0.2
 
 
 def assets_dir() -> Path:
@@ -56,6 +60,11 @@ def assets_dir() -> Path:
 def default_objects_dir() -> Path:
     """The demo objects: a BOP models folder (1 mug, 2 power_drill, 3 can), mm."""
     return assets_dir() / "objects"
+
+
+def foxglove_layout() -> Path:
+    """The Foxglove layout of the output bag, ``config/foxglove_layout.json``."""
+    return Path(__file__).resolve().parent.parent / "config" / "foxglove_layout.json"
 
 
 def default_checkpoint() -> Path:
@@ -86,6 +95,10 @@ class DemoConfig:
             ``targets_per_image`` in tests); the defaults are the training generator's.
         sheet_images: at most this many images on the outline sheet.
         n_pixels: query pixels whose correspondence distributions are drawn.
+        offline: replay without DDS (the node's per-frame path in this process).
+        rate_hz: frame rate of the bag's stamps.
+        pipeline_factory: test seam of the node (``PipelineParams -> FramePipeline``, e.g. an
+            oracle); None: the node loads the checkpoint.
     """
 
     out: Path = Path("out/demo")
@@ -104,6 +117,9 @@ class DemoConfig:
     synth_overrides: dict = field(default_factory=dict)
     sheet_images: int = 8
     n_pixels: int = 3
+    offline: bool = False
+    rate_hz: float = 2.0
+    pipeline_factory: object | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
@@ -153,6 +169,9 @@ class DemoSummary:
     files: dict[str, Path]
     stage_seconds: dict[str, float]
     warnings: tuple[str, ...] = ()
+    mode: str = "dds"
+    frames_per_s: float = 0.0
+    wall_s: float = 0.0
 
     @property
     def average_recall(self) -> float | None:
@@ -165,11 +184,13 @@ class DemoSummary:
             return "n/a" if v is None else f"{v:.3f}"
 
         e = self.eval
+        how = "through surfemb_node over DDS (loopback)" if self.mode == "dds" else \
+            "offline (the node's per-frame path, no DDS)"
         lines = [
             f"demo: {self.n_images} held-out test images, {self.n_crops} objects "
-            f"(GT boxes), {self.n_poses} poses; checkpoint {self.checkpoint}",
-            f"  time per image: {self.mean_time_per_image_s:.2f} s (crops + query model + "
-            f"pose estimation, device as configured)",
+            f"(GT boxes), {self.n_poses} poses, {how}; checkpoint {self.checkpoint}",
+            f"  time per image: {self.mean_time_per_image_s:.2f} s (frame in -> poses out); "
+            f"replay {self.frames_per_s:.2f} frames/s; whole demo {self.wall_s:.0f} s",
             f"  AR {f(e.get('bop19_average_recall'))}  (VSD {f(e.get('bop19_average_recall_vsd'))}"
             f", MSSD {f(e.get('bop19_average_recall_mssd'))}, "
             f"MSPD {f(e.get('bop19_average_recall_mspd'))}),  ADD(-S) recall "
@@ -179,10 +200,15 @@ class DemoSummary:
         if self.warnings:
             lines.append(f"  warnings: {len(self.warnings)} (listed in summary.json); first: "
                          f"{self.warnings[0]}")
-        lines += [
-            "  files:",
-        ]
+        lines += ["  files:"]
         lines += [f"    {k:<14} {p}" for k, p in self.files.items()]
+        bag = self.files.get("bag")
+        if bag is not None:
+            lines += [
+                f"  open the output bag in Foxglove: File > Open local file(s) > "
+                f"{next(Path(bag).glob('*.mcap'), bag)}",
+                f"    then Layout > Import from file > {foxglove_layout()} "
+                "(overlay image, 3D mesh markers in the camera frame, diagnostics)"]
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -194,7 +220,8 @@ class DemoSummary:
                 "mean_time_per_image_s": self.mean_time_per_image_s, "eval": e,
                 "files": {k: str(v) for k, v in self.files.items()},
                 "stage_seconds": {k: round(v, 3) for k, v in self.stage_seconds.items()},
-                "warnings": list(self.warnings)}
+                "warnings": list(self.warnings), "mode": self.mode,
+                "frames_per_s": self.frames_per_s, "wall_s": round(self.wall_s, 3)}
 
 
 def _say(echo: Callable[[str], None] | None, text: str) -> None:
@@ -278,82 +305,78 @@ def _estimator_config(config: DemoConfig):
     return EstimatorConfig(depth_adjust=bool(config.use_depth))
 
 
-class GuardedEstimator:
-    """A ``PoseEstimator`` whose unexpected errors in one crop do not end the demo.
+def node_parameters(config: DemoConfig, checkpoint: Path) -> dict:
+    """The node's parameters (name -> value) for the demo's settings."""
+    params = {"checkpoint": str(checkpoint), "device": config.device, "tta": config.tta,
+              "crop_res": config.crop_res, "use_depth": bool(config.use_depth),
+              "seed": config.seed, "n_surface_samples": config.n_surface_samples}
+    if config.objects_dir is not None:
+        raise ConfigError("the demo replays through the node, which reads an objects YAML: "
+                          "objects_dir is not supported any more (use the node's "
+                          "objects_file parameter with surfemb bag replay)")
+    for f in fields(_estimator_config(config)):
+        v = getattr(_estimator_config(config), f.name)
+        params[f"estimator.{f.name}"] = list(v) if isinstance(v, tuple) else v
+    return params
 
-    ``estimate_batch`` runs the estimator's batch; when that raises a ``RuntimeError`` or
-    ``IndexError`` (an estimator bug on some input, not a user error), the crops are done one by
-    one and each crop that raises gets a "no pose" outcome whose ``failure`` holds the error;
-    a warning names the error, and :attr:`errors` collects them for the summary. Typed errors
-    of the project (``SurfEmbError``: bad shapes, settings) are not caught.
 
-    Args:
-        estimator: the ``PoseEstimator``.
-    """
+def _overlay_pictures(bag_dir: Path, out: Path, limit: int) -> tuple[list[Path], object]:
+    """The node's overlay images of the output bag as PNGs, and their contact sheet."""
+    from surfemb_core.io import save_png
+    from surfemb_core.viz.outlines import contact_sheet
+    from surfemb_ros.bag.io import open_bag
+    from surfemb_ros.bag.types import deserialize
+    from surfemb_ros.conversions import color_to_rgb, image_to_numpy
 
-    _CAUGHT = (RuntimeError, IndexError)
-
-    def __init__(self, estimator):
-        self.estimator = estimator
-        self.errors: list[str] = []
-
-    def _failed(self, err: Exception):
-        from surfemb_core.pose import PoseEstimate, PoseHypotheses
-
-        msg = f"estimator error ({type(err).__name__}: {str(err)[:200]})"
-        log.warning("one crop gets no pose: %s", msg)
-        self.errors.append(msg)
-        return PoseEstimate(pose=None, score=-float("inf"), hypotheses=PoseHypotheses.empty(),
-                            refined=False, failure=msg, timings={})
-
-    def estimate(self, obs, surface, generator=None):
-        try:
-            return self.estimator.estimate(obs, surface, generator)
-        except self._CAUGHT as err:
-            if isinstance(err, SurfEmbError):  # e.g. RenderError: the project's own, typed
-                raise
-            return self._failed(err)
-
-    def estimate_batch(self, observations, surfaces, generator=None):
-        try:
-            return self.estimator.estimate_batch(observations, surfaces, generator)
-        except self._CAUGHT as err:
-            if isinstance(err, SurfEmbError):
-                raise
-            return [self.estimate(o, s, generator) for o, s in zip(observations, surfaces)]
+    bag = open_bag(bag_dir)
+    paths, tiles, caps = [], [], []
+    for i, m in enumerate(bag.messages(["/surfemb_node/debug/overlay"])):
+        msg = deserialize(m.data, m.msgtype)
+        arr, enc = image_to_numpy(msg)
+        rgb = np.ascontiguousarray(color_to_rgb(arr, enc))
+        paths.append(save_png(out / f"{i:04d}.png", rgb))
+        if len(tiles) < limit:
+            tiles.append(rgb)
+            caps.append(f"frame {i} (node overlay)")
+    sheet = contact_sheet(tiles, caps, cols=4, thumb_width=400) if tiles else None
+    return paths, sheet
 
 
 def run_demo(config: DemoConfig = DemoConfig(), progress: bool = False,
              echo: Callable[[str], None] | None = None) -> DemoSummary:
-    """Run the whole demo (see the module docstring) and return what it wrote.
+    """Run the main job (see the module docstring) and return what it wrote.
 
     Args:
         config: settings.
-        progress: tqdm progress bars for the long loops (synthesis, inference, evaluation).
+        progress: tqdm progress bars for the long loops (synthesis, replay, pictures).
         echo: called with a line of text at each step (e.g. ``print``); None: logging only.
 
     Returns:
         DemoSummary.
 
     Raises:
-        MissingFileError: the checkpoint (or objects folder) does not exist.
+        MissingFileError: the checkpoint does not exist (before anything is rendered).
         CheckpointError: the checkpoint does not fit the demo objects.
         ConfigError: bad settings.
+        KeyboardInterrupt: Ctrl-C; the output bag is closed (readable).
     """
     from surfemb_core.bop.dataset import BopSplit
     from surfemb_core.bop.results import read_results_csv
-    from surfemb_core.eval.evaluate import EvalConfig, evaluate_results, targets_from_gt
-    from surfemb_core.eval.infer import InferConfig, ObjectSurfaceSource, run_inference
-    from surfemb_core.eval.plots import plot_recall_curves, save_png
-    from surfemb_core.pose import PoseEstimator
+    from surfemb_core.eval.plots import plot_recall_curves
+    from surfemb_core.io import save_png
     from surfemb_core.render.renderer import get_renderer
+    from surfemb_core.viz.demo_pictures import embedding_sheet, outline_sheet
+    from surfemb_ros.bag.cli import ros_environment
+    from surfemb_ros.bag.from_bop import FromBopConfig, bop_to_bag
+    from surfemb_ros.bag.replay import ReplayConfig, replay_bag
 
+    t_all = time.perf_counter()
     out = config.out
     ckpt_path = Path(config.checkpoint or default_checkpoint())
     # fail before any rendering when the checkpoint is absent
     if not ckpt_path.is_file():
         raise missing_checkpoint_error(ckpt_path)
-    est_cfg = _estimator_config(config)
+    params = node_parameters(config, ckpt_path)
     out.mkdir(parents=True, exist_ok=True)
     times: dict[str, float] = {}
     files: dict[str, Path] = {}
@@ -371,204 +394,81 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = False,
         _say(echo, f"      rendered {synth.n_new} image(s), {synth.images_per_s:.1f} img/s")
     else:
         _say(echo, "      already there")
-
-    # 2. inference with GT boxes
-    t = time.perf_counter()
-    _say(echo, f"[2/5] inference: GT boxes, {config.crop_res} px crops, TTA "
-               f"{'on' if config.tta else 'off'}, {'RGB-D' if config.use_depth else 'RGB'}, "
-               f"{est_cfg.n_samples} hypotheses, device {config.device}")
     ck = load_demo_checkpoint(ckpt_path, objects, config.device)
-    model = ck.model
-    icfg = InferConfig(res=config.crop_res, tta=config.tta, use_depth=config.use_depth,
-                       n_surface_samples=config.n_surface_samples, seed=config.seed,
-                       device=config.device)
-    estimator = GuardedEstimator(PoseEstimator(est_cfg, device=config.device))
-    usable = {i: o for i, o in objects.items() if i in set(model.obj_ids)}
-    surfaces = ObjectSurfaceSource(model, usable, ck.normalisation, icfg.n_surface_samples)
-    # the one-time work per object first, so that its time shows apart from the images'
-    t_surf = time.perf_counter()
-    obj_it: Iterable = sorted(usable)
-    if progress:
-        from tqdm import tqdm
+    usable = {i: o for i, o in objects.items() if i in set(ck.model.obj_ids)}
 
-        obj_it = tqdm(obj_it, desc="surface samples + keys", unit="obj")
-    for obj_id in obj_it:
-        surfaces.get(obj_id)
-    times["surfaces"] = time.perf_counter() - t_surf
-    _say(echo, f"      surface samples ({icfg.n_surface_samples} per object, cached on disk) "
-               f"and keys of {len(usable)} objects: {times['surfaces']:.1f} s")
-    results_csv = out / "results.csv"
-    stats = run_inference(split, model, estimator, surfaces, results_csv, None, icfg,
-                          images=images, resume=False, progress=progress)
-    files["results"] = results_csv
-    times["inference"] = time.perf_counter() - t - times["surfaces"]
-    _say(echo, f"      {stats.crops} crops, {stats.poses} poses, {stats.failures} without a "
-               f"pose, {stats.mean_image_time_s:.2f} s per image")
-    if estimator.errors:
-        _say(echo, f"      WARNING: the estimator raised on {len(estimator.errors)} crop(s), "
-                   f"which got no pose; first: {estimator.errors[0]}")
-
-    # 3. evaluation
+    # 2. the bag
     t = time.perf_counter()
-    _say(echo, "[3/5] evaluation: BOP19 AR (VSD, MSSD, MSPD) and ADD(-S)")
-    results = read_results_csv(results_csv)
-    targets = [tg for tg in targets_from_gt(split, images=images) if tg.obj_id in usable]
-    renderer = get_renderer()
-    report = evaluate_results(split, usable, results, targets, EvalConfig(), renderer,
-                              progress=progress)
-    ev = report.to_dict()
-    ev.update({"results": str(results_csv), "dataset": str(root), "split": DEMO_SPLIT,
-               "checkpoint": str(ckpt_path), "mean_inference_time_per_image_s":
-               stats.mean_image_time_s, "images": [list(k) for k in images]})
-    eval_json = out / "eval.json"
-    eval_json.write_text(json.dumps(ev, indent=2) + "\n")
-    files["eval"] = eval_json
-    files["recall_curves"] = save_png(out / "recall_curves.png",
-                                      plot_recall_curves(report.curves))
-    table = report.table()
-    if echo is not None:
+    ros_environment()
+    in_bag = out / "scenes_bag"
+    shutil.rmtree(in_bag, ignore_errors=True)
+    _say(echo, f"[2/5] bag: surfemb bag from-bop -> {in_bag} (colour, depth, camera info, "
+               f"GT boxes as detections, ground truth; {config.rate_hz:g} Hz)")
+    bop_to_bag(FromBopConfig(dataset=root, split=DEMO_SPLIT, out=in_bag, depth=True,
+                             rate_hz=config.rate_hz, images=images), progress=progress)
+    files["input_bag"] = in_bag
+    times["bag"] = time.perf_counter() - t
+
+    # 3. replay through the node
+    t = time.perf_counter()
+    mode = "offline" if config.offline else "dds"
+    how = ("offline, no DDS" if config.offline else
+           "publisher -> surfemb_node -> subscriber over DDS on loopback")
+    _say(echo, f"[3/5] replay: {how}; {config.crop_res} px crops, "
+               f"TTA {'on' if config.tta else 'off'}, "
+               f"{'RGB-D' if config.use_depth else 'RGB'}, "
+               f"{params['estimator.n_samples']} hypotheses, device {config.device}")
+    rep = replay_bag(ReplayConfig(bag=in_bag, out=out, mode=mode, params=params, fresh=True),
+                     pipeline_factory=config.pipeline_factory, progress=progress, echo=None)
+    files.update({"results": rep.files["results"], "bag": rep.files["bag"]})
+    times["replay"] = time.perf_counter() - t
+    results = read_results_csv(out / "results.csv")
+    n_crops = sum(1 for k in images for i in split.gt_info(*k)
+                  if i.visib_fract >= 0.1 and i.px_count_visib > 0)  # the GT boxes
+    _say(echo, f"      {rep.processed} frames, {n_crops} detections, "
+               f"{len(results)} poses, {rep.fps:.2f} frames/s")
+
+    # 4. evaluation (done by the replay against the bag's ground truth)
+    _say(echo, "[4/5] evaluation: BOP19 AR (VSD, MSSD, MSPD) and ADD(-S)")
+    ev = dict(rep.eval or {})
+    files["eval"] = out / "eval.json"
+    if rep.report is not None:
+        files["recall_curves"] = save_png(out / "recall_curves.png",
+                                          plot_recall_curves(rep.report.curves))
+    table = rep.table or ""
+    if echo is not None and table:
         echo(table)
-    times["evaluation"] = time.perf_counter() - t
+    times_img = [r.time_s for r in results]
+    mean_t = float(np.mean(times_img)) if times_img else float("nan")
 
-    # 4. pictures
+    # 5. pictures
     t = time.perf_counter()
-    _say(echo, "[4/5] pictures: outlines (green estimate, red ground truth), embeddings")
-    sheet = outline_sheet(split, usable, results, images[: config.sheet_images], renderer,
-                          progress=progress)
-    files["outlines"] = save_png(out / "outlines.png", sheet)
-    emb = embedding_sheet(split, usable, model, ck.normalisation, images, renderer, config)
+    _say(echo, "[5/5] pictures: outlines (green estimate, red ground truth), embeddings, "
+               "the node's overlays")
+    renderer = get_renderer()
+    files["outlines"] = save_png(out / "outlines.png", outline_sheet(
+        split, usable, results, images[: config.sheet_images], renderer, progress=progress))
+    emb = embedding_sheet(split, usable, ck.model, ck.normalisation, images, renderer,
+                          crop_res=config.crop_res, tta=config.tta, device=config.device,
+                          n_surface_samples=config.n_surface_samples, seed=config.seed,
+                          n_pixels=config.n_pixels)
     if emb is not None:
         files["embeddings"] = save_png(out / "embeddings.png", emb)
     else:
         log.warning("no instance visible enough for the embedding picture")
+    shutil.rmtree(out / "overlays", ignore_errors=True)
+    ov, sheet = _overlay_pictures(rep.files["bag"], out / "overlays", config.sheet_images)
+    if sheet is not None:
+        files["overlays"] = save_png(out / "overlays.png", sheet)
+        files["overlay_pngs"] = out / "overlays"
     times["pictures"] = time.perf_counter() - t
 
     files["summary"] = out / "summary.json"
     summary = DemoSummary(
         out=out, data_root=root, split=DEMO_SPLIT, checkpoint=ckpt_path, n_images=len(images),
-        n_crops=stats.crops, n_poses=stats.poses,
-        mean_time_per_image_s=float(stats.mean_image_time_s), eval=ev, table=table,
-        files=files, stage_seconds=times,
-        warnings=tuple(stats.warnings) + tuple(estimator.errors))
+        n_crops=n_crops, n_poses=len(results), mean_time_per_image_s=mean_t, eval=ev,
+        table=table, files=files, stage_seconds=times, warnings=tuple(rep.warnings),
+        mode=mode, frames_per_s=rep.fps, wall_s=time.perf_counter() - t_all)
     files["summary"].write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
-    _say(echo, "[5/5] summary")
+    _say(echo, "summary")
     return summary
-
-
-def _mssd_over_diameter(obj, pose, gts, syms_cache: dict) -> float:
-    """Smallest MSSD / diameter of an estimate against GT instances of its object."""
-    from surfemb_core.eval.metrics import mssd
-    from surfemb_core.eval.symmetry import object_symmetry_transforms
-
-    if not gts:
-        return float("inf")
-    if obj.obj_id not in syms_cache:
-        syms_cache[obj.obj_id] = object_symmetry_transforms(obj)
-    pts = np.asarray(obj.mesh.vertices, dtype=np.float64)
-    return min(mssd(pose, g.pose, pts, syms_cache[obj.obj_id]) for g in gts) / obj.diameter
-
-
-def outline_sheet(split, objects: dict, results: Iterable, images: list[tuple[int, int]],
-                  renderer, cols: int = 4, thumb_width: int = 400,
-                  progress: bool = False) -> np.ndarray:
-    """Contact sheet: each image with GT (red) and estimated (green) silhouette outlines.
-
-    Every estimate of the image is drawn (the stand-in detector gives one per visible GT
-    instance), and every GT instance of the estimated objects. The caption gives the scene,
-    image and how many estimates have MSSD < ``OUTLINE_OK_MSSD`` x diameter.
-
-    Returns:
-        (H, W, 3) uint8 RGB sheet.
-    """
-    from surfemb_core.bop.results import by_image
-    from surfemb_core.viz.outlines import contact_sheet, draw_pose_outlines
-
-    per_image = by_image(list(results))
-    tiles, captions = [], []
-    syms: dict = {}
-    it: Iterable = images
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(images, desc="outlines", unit="img")
-    for scene_id, im_id in it:
-        rgb = split.rgb(scene_id, im_id)
-        K = split.camera(scene_id, im_id).K
-        gts = [g for g in split.gt(scene_id, im_id) if g.obj_id in objects]
-        rows = [r for r in per_image.get((scene_id, im_id), []) if r.obj_id in objects]
-        est = [(objects[r.obj_id], r.pose) for r in rows]
-        ok = sum(_mssd_over_diameter(objects[r.obj_id], r.pose,
-                                     [g for g in gts if g.obj_id == r.obj_id], syms)
-                 < OUTLINE_OK_MSSD for r in rows)
-        tiles.append(draw_pose_outlines(renderer, rgb, K, est,
-                                        [(objects[g.obj_id], g.pose) for g in gts]))
-        captions.append(f"s{scene_id} im{im_id}: {ok}/{len(rows)} est. MSSD<{OUTLINE_OK_MSSD}d")
-    return contact_sheet(tiles, captions, cols=cols, thumb_width=thumb_width)
-
-
-def embedding_sheet(split, objects: dict, model, normalisation, images, renderer,
-                    config: DemoConfig) -> np.ndarray | None:
-    """Embedding picture of the most visible known instance of the first image that has one.
-
-    Panels (``surfemb_core.viz.embeddings.instance_pictures``): the crop with the query pixels
-    marked, the predicted mask probability, the query image, the keys at the ground-truth
-    object coordinates, and the correspondence distribution of each query pixel on the object.
-
-    Returns:
-        (H, W, 3) uint8 RGB, or None when no instance is visible enough.
-    """
-    import cv2
-    import torch
-
-    from surfemb_core.geometry.crop import inference_crop, warp_crop
-    from surfemb_core.models.inference import infer_queries, object_keys
-    from surfemb_core.objects import even_surface_samples
-    from surfemb_core.viz.embeddings import instance_pictures
-
-    known = set(int(i) for i in model.obj_ids) & set(objects)
-    for scene_id, im_id in images:
-        gts, infos = split.gt(scene_id, im_id), split.gt_info(scene_id, im_id)
-        cand = [g for g, (gt, info) in enumerate(zip(gts, infos))
-                if gt.obj_id in known and info.visib_fract >= 0.5 and info.px_count_visib > 0]
-        if not cand:
-            continue
-        g = max(cand, key=lambda i: infos[i].px_count_visib)
-        gt, info = gts[g], infos[g]
-        obj = objects[gt.obj_id]
-        x, y, w, h = (float(v) for v in info.bbox_visib)
-        K = split.camera(scene_id, im_id).K
-        crop = inference_crop((x, y, x + w, y + h), K, res=config.crop_res)
-        crop_rgb = warp_crop(split.rgb(scene_id, im_id), crop)
-        visib = warp_crop(split.mask(scene_id, im_id, g, visib=True).astype(np.uint8), crop,
-                          cv2.INTER_NEAREST).astype(bool)
-        ren = renderer.render_object(obj, crop.K_crop, gt.pose, config.crop_res,
-                                     config.crop_res)
-        q = infer_queries(model, crop_rgb[None], [gt.obj_id], tta=config.tta,
-                          device=config.device)
-        idx = model.obj_index(gt.obj_id)
-        key_img = np.zeros((config.crop_res, config.crop_res, model.emb_dim), np.float32)
-        center, radius = normalisation(gt.obj_id)
-        if ren.mask.any():
-            # rendered coordinates use the object's own sphere; re-normalise to the checkpoint's
-            pts = obj.denormalize(ren.coords[ren.mask].astype(np.float64))
-            coords = torch.from_numpy(((pts - center) / radius).astype(np.float32))
-            with torch.no_grad():
-                key_img[ren.mask] = model.keys(idx, coords.to(config.device)).cpu().numpy()
-        samples = even_surface_samples(obj, n=config.n_surface_samples)
-        pts_norm = ((np.asarray(samples.points, np.float64) - center) / radius).astype(np.float32)
-        keys = object_keys(model, gt.obj_id, pts_norm)
-        keys = keys.detach().cpu().numpy() if hasattr(keys, "detach") else np.asarray(keys)
-        rng = np.random.default_rng([config.seed, scene_id, im_id, g])
-        vs, us = np.nonzero(visib & ren.mask)
-        if len(us) == 0:
-            continue
-        pick = rng.choice(len(us), size=min(config.n_pixels, len(us)), replace=False)
-        pixels = [(int(us[i]), int(vs[i])) for i in pick]
-        pics = instance_pictures(
-            crop_rgb, q.mask_logits[0].cpu().numpy(), q.queries[0].cpu().numpy(), key_img,
-            ren.mask, pixels, np.asarray(samples.points), keys, gt.pose.R_cam_obj,
-            gt.pose.t_cam_obj, crop.K_crop, ren.depth)
-        log.info("embedding picture: scene %d image %d instance %d (object %d %s)", scene_id,
-                 im_id, g, gt.obj_id, obj.name)
-        return pics["sheet"]
-    return None

@@ -1,14 +1,16 @@
-"""``surfemb demo``: the whole SurfEmb pipeline on the embedded objects and checkpoint.
+"""``surfemb demo``: the main job on the embedded objects and checkpoint, through the node.
 
 Example::
 
     surfemb demo                                   # defaults: 8 images, seed 7, CPU, RGB
     surfemb demo --images 4 --depth --out out/demo_rgbd
+    surfemb demo --offline                         # the node's per-frame path without DDS
     surfemb demo --checkpoint run/model.pt
 
-Renders held-out synthetic test scenes of the demo objects (mug, power drill, can), estimates
-the poses of every visible object (ground-truth boxes as the stand-in detector), evaluates them
-(BOP19 AR) and draws pictures. Everything lands in ``--out``; see docs/demo.md.
+Renders held-out synthetic test scenes of the demo objects (mug, power drill, can), writes
+them as a rosbag2 bag (MCAP), replays the bag through ``surfemb_node`` over DDS on loopback
+(ground-truth boxes as the stand-in detector), evaluates the poses (BOP19 AR) and draws
+pictures. Everything lands in ``--out``; see docs/demo.md.
 """
 
 from __future__ import annotations
@@ -40,6 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pose hypotheses per crop (default: EstimatorConfig's 10000)")
     parser.add_argument("--surface-samples", type=int, default=75_000,
                         help="even surface samples per object (default 75000)")
+    parser.add_argument("--offline", action="store_true",
+                        help="replay without DDS: the node's per-frame path in this process")
+    parser.add_argument("--rate", type=float, default=2.0,
+                        help="frame rate of the bag's stamps, Hz (default 2)")
     parser.add_argument("--json", action="store_true",
                         help="print the summary as one JSON line at the end")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -61,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     config = DemoConfig(out=args.out, checkpoint=args.checkpoint, images=args.images,
                         seed=args.seed, use_depth=args.depth, device=args.device,
                         tta=not args.no_tta, n_surface_samples=args.surface_samples,
-                        estimator=estimator)
+                        estimator=estimator, offline=args.offline, rate_hz=args.rate)
     summary = run_demo(config, progress=not args.no_progress, echo=print)
     print(summary.text())
     if args.json:

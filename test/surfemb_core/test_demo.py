@@ -1,4 +1,5 @@
-"""The demo end to end on two tiny held-out images with a tiny random-init checkpoint.
+"""The main job end to end on two tiny held-out images with a tiny random-init checkpoint:
+scenes -> bag -> the node over DDS (or offline) -> metrics and pictures.
 
 A random model gives wrong poses; the test checks that every step runs and writes its files,
 that the files agree with each other, and that the demo refuses what it must refuse.
@@ -13,6 +14,9 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
+pytest.importorskip("rclpy", reason="the main job replays through the ROS node")
+pytest.importorskip("vision_msgs.msg", reason="vision_msgs is not built")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _tiny_checkpoint(path):
@@ -78,10 +82,21 @@ def test_demo_end_to_end(tiny, monkeypatch, capsys):
         [ev["bop19_average_recall_vsd"], ev["bop19_average_recall_mssd"],
          ev["bop19_average_recall_mspd"]]))
     assert "AR_MSSD" in s.table and any("AR_MSSD" in ln for ln in lines)
+    # the bags: the input written by from-bop, the output with the node's outputs (DDS)
+    from mcap.reader import make_reader
+
+    assert s.mode == "dds" and s.files["input_bag"] == out / "scenes_bag"
+    with open(next((out / "bag").glob("*.mcap")), "rb") as f:
+        summ = make_reader(f).get_summary()
+    counts = {summ.channels[c].topic: n
+              for c, n in summ.statistics.channel_message_counts.items()}
+    assert counts["/surfemb_node/detections"] == 2 and counts["/camera/color/image_raw"] == 2
+    assert counts["/surfemb_node/debug/overlay"] == 2 and counts.get("/diagnostics", 0) >= 1
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["0000.png", "0001.png"]
     # 4. pictures: decodable PNGs of sensible sizes
     import cv2
 
-    for name in ("recall_curves", "outlines", "embeddings"):
+    for name in ("recall_curves", "outlines", "embeddings", "overlays"):
         path = s.files[name]
         assert path == out / f"{name}.png"
         img = cv2.imread(str(path))
@@ -92,6 +107,8 @@ def test_demo_end_to_end(tiny, monkeypatch, capsys):
     assert summary["n_poses"] == s.n_poses
     assert s.mean_time_per_image_s > 0
     assert "time per image" in s.text() and str(out / "outlines.png") in s.text()
+    assert "Foxglove" in s.text().splitlines()[-2] and "foxglove_layout.json" in \
+        s.text().splitlines()[-1]
 
     # second run through the CLI: the scenes are not rendered again, results start afresh
     before = (out / "data" / "test" / "000000" / "rgb" / "000000.jpg").stat().st_mtime_ns
@@ -121,8 +138,10 @@ def test_demo_rgbd(tiny, monkeypatch):
 
     tmp, ckpt = tiny
     monkeypatch.setenv("SURFEMB_CACHE", str(tmp / "cache"))
-    cfg = _tiny_config(tmp, ckpt, out=tmp / "rgbd", images=1, seed=3, use_depth=True)
+    cfg = _tiny_config(tmp, ckpt, out=tmp / "rgbd", images=1, seed=3, use_depth=True,
+                       offline=True)
     s = run_demo(cfg)
+    assert s.mode == "offline" and (tmp / "rgbd" / "bag" / "metadata.yaml").is_file()
     rows = read_results_csv(tmp / "rgbd" / "results.csv")
     assert s.n_images == 1 and len(rows) == s.n_poses
     assert all(r.pose.t_cam_obj[2] > 0 for r in rows)
@@ -194,8 +213,9 @@ def test_cli_options_reach_the_config(monkeypatch, tmp_path, capsys):
     monkeypatch.setattr(demo, "run_demo", fake_run_demo)
     assert main(["demo", "--out", str(tmp_path), "--images", "3", "--seed", "11", "--depth",
                  "--no-tta", "--fast", "--hypotheses", "500", "--surface-samples", "2000",
-                 "--no-progress", "--json"]) == 0
+                 "--no-progress", "--json", "--offline", "--rate", "5"]) == 0
     c = got["config"]
+    assert c.offline is True and c.rate_hz == 5.0
     assert (c.out, c.images, c.seed, c.use_depth, c.tta, c.n_surface_samples) == (
         tmp_path, 3, 11, True, False, 2000)
     from surfemb_core.pose import EstimatorConfig
@@ -209,33 +229,3 @@ def test_cli_options_reach_the_config(monkeypatch, tmp_path, capsys):
     assert demo._estimator_config(demo.DemoConfig(out=tmp_path)).depth_adjust is False
     assert main(["demo", "--seed", "0", "--out", str(tmp_path)]) == 1
     assert "not held out" in capsys.readouterr().err
-
-
-def test_guarded_estimator_turns_a_crop_crash_into_no_pose():
-    from surfemb_core.demo import GuardedEstimator
-    from surfemb_core.errors import RenderError, ShapeError
-
-    class Flaky:
-        def estimate(self, obs, surface, generator=None):
-            if obs == "bad":
-                raise RuntimeError("index -9223372036854775808 is out of bounds")
-            if obs == "typed":
-                raise ShapeError("queries and keys differ")
-            if obs == "render":
-                raise RenderError("no EGL")
-            return ("pose of", obs)
-
-        def estimate_batch(self, observations, surfaces, generator=None):
-            return [self.estimate(o, s, generator) for o, s in zip(observations, surfaces)]
-
-    g = GuardedEstimator(Flaky())
-    out = g.estimate_batch(["a", "bad", "c"], [1, 2, 3], None)
-    assert out[0] == ("pose of", "a") and out[2] == ("pose of", "c")
-    assert out[1].pose is None and "RuntimeError" in out[1].failure
-    assert out[1].score == -float("inf")
-    assert len(g.errors) == 1 and "out of bounds" in g.errors[0]
-    with pytest.raises(ShapeError):  # the project's typed errors are not swallowed
-        g.estimate_batch(["typed"], [1], None)
-    with pytest.raises(RenderError):  # a RuntimeError, but the project's own
-        g.estimate_batch(["render"], [1], None)
-    assert len(g.errors) == 1
