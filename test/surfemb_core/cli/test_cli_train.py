@@ -73,3 +73,21 @@ def test_tiny_run_prints_strict_json_and_writes_config(toy, tmp_path, capsys):
     assert main(args) == 1
     assert "already holds a run" in _one_error_line(capsys.readouterr().err)
     assert _snapshot(run) == before
+
+
+def test_trainer_writes_config_only_after_the_resume_checks(tmp_path):
+    from surfemb_core.errors import MissingFileError
+    from surfemb_core.models import SurfEmbModel
+    from surfemb_core.train.trainer import TrainConfig, Trainer
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"old": true}\n')
+    (run / "latest.json").write_text('{"step": 3, "checkpoint": "checkpoints/gone.pt"}\n')
+    before = _snapshot(run)
+    model = SurfEmbModel([1], width=0.125, mlp_hidden_features=16)
+    trainer = Trainer(model, {}, None, None, TrainConfig(steps=1, batch_size=1, workers=0),
+                      run, resume=True, run_config={"new": float("nan")})
+    with pytest.raises(MissingFileError, match="gone.pt"):
+        trainer.run()                                   # the resume check fails first
+    assert _snapshot(run) == before and not (run / "checkpoints").exists()
