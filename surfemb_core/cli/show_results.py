@@ -42,8 +42,8 @@ def run(args: argparse.Namespace) -> int:
     from surfemb_core.bop.results import by_image, read_results_csv
     from surfemb_core.errors import SurfEmbError
     from surfemb_core.eval.metrics import mssd
-    from surfemb_core.eval.plots import save_png
     from surfemb_core.eval.symmetry import object_symmetry_transforms
+    from surfemb_core.io import save_png
     from surfemb_core.objects import load_bop_models
     from surfemb_core.render import Renderer
     from surfemb_core.viz.outlines import contact_sheet, draw_pose_outlines
