@@ -33,7 +33,7 @@ def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("toolkit_parity") / "lmo"
     shutil.copytree(HERE / "data" / "lmo", root)
     models = root / "models_eval"
-    models.mkdir()
+    models.mkdir(exist_ok=True)
     info_src = json.loads((ASSETS / "models_info.json").read_text())
     info = {}
     for src, dst in ID_MAP.items():
