@@ -71,8 +71,21 @@ def test_dds_equals_offline_equals_core(tiny_scenes, tiny_bag, oracle_factory, t
     for e in (ev, ev_off):
         e.pop("mean_time_per_image_s")  # wall times differ
     assert ev == ev_off
-    assert ev["n_targets"] >= 5 and ev["bop19_average_recall_mssd"] > 0.1
-    assert ev["bop19_average_recall_vsd"] is not None  # the bag has depth: VSD computed
+    assert ev["n_targets"] >= 5 and ev["bop19_average_recall_vsd"] is not None  # depth: VSD
+    # the evaluation against the bag's ground truth == the core's on the BOP files
+    from surfemb_core.bop.dataset import BopSplit
+    from surfemb_core.eval.evaluate import evaluate_results, targets_from_gt
+    from surfemb_core.objects.model import load_objects_config
+    from surfemb_core.pipeline import default_objects_file
+
+    sp = BopSplit(*tiny_scenes)
+    objects = load_objects_config(default_objects_file()).objects
+    core = evaluate_results(sp, objects, dds, targets_from_gt(sp)).to_dict()
+    assert core["n_targets"] == ev["n_targets"] and core["n_estimates"] == ev["n_estimates"]
+    for k in ("bop19_average_recall_mssd", "bop19_average_recall_mspd", "add_s_recall"):
+        assert ev[k] == pytest.approx(core[k], abs=1e-12), k
+    assert ev["bop19_average_recall_vsd"] == pytest.approx(core["bop19_average_recall_vsd"],
+                                                           abs=0.02)
     # the output bag: inputs + the node's outputs, read by the independent reader
     for mode in ("dds", "offline"):
         with open(next((tmp_path / mode / "bag").glob("*.mcap")), "rb") as f:
@@ -84,6 +97,19 @@ def test_dds_equals_offline_equals_core(tiny_scenes, tiny_bag, oracle_factory, t
                   "/surfemb_node/poses", "/surfemb_node/markers",
                   "/surfemb_node/debug/overlay", "/tf"):
             assert counts.get(t) == 3, (mode, t, counts)
+    # every topic the Foxglove layout shows is in the output bag
+    from surfemb_core.demo import foxglove_layout
+    from surfemb_ros.bag.io import open_bag
+
+    layout = json.loads(foxglove_layout().read_text())
+    named = set()
+    for panel in layout["configById"].values():
+        named |= {v for k, v in panel.get("imageMode", {}).items() if k.endswith("Topic")}
+        named |= set(panel.get("topics", {}))
+        named |= {panel[k] for k in ("topicToRender", "topicPath") if k in panel}
+    assert "/surfemb_node/debug/overlay" in named and "/surfemb_node/markers" in named
+    assert named <= set(open_bag(tmp_path / "dds" / "bag").topics), named
+    assert layout["configById"]["3D!scene"]["followTf"] == "camera_color_optical_frame"
     # a second run resumes every frame and leaves the results as they were
     again = replay_bag(ReplayConfig(bag=tiny_bag, out=tmp_path / "dds", mode="offline",
                                     params=fast_params), pipeline_factory=oracle_factory)
