@@ -18,8 +18,9 @@ Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best 
 ``EstimatorConfig()``; ``authors`` the authors' configuration of the same method on the same
 inputs (``EstimatorConfig.authors()``: every hypothesis scored, one refinement of the best).
 The loaded mode times the default setting on ``--loaded-crops`` sharp crops while a second
-process keeps both cores busy (two spinning workers). ``--inter-op`` also times one frame of 4
-crops through ``estimate_batch`` sequentially and with inter-op workers.
+process keeps both cores busy (two spinning workers). ``--inter-op`` also times one frame of
+``--inter-op-crops`` crops through ``estimate_batch`` with 1 and 2 inter-op workers. The hog runs
+at nice 19 (the machine is shared).
 Give ``cat /proc/loadavg`` beside every figure: the load average is printed and in the JSON.
 CUDA runs when ``--device cuda`` and a GPU is present. The last printed line is JSON.
 """
@@ -88,6 +89,7 @@ def authors_config() -> EstimatorConfig:
 
 
 def _hog(stop) -> None:  # pragma: no cover - runs in a child process
+    os.nice(19)  # the machine is shared: the hog yields to everyone else's work
     x = 0
     while not stop.is_set():
         for _ in range(100_000):
@@ -215,6 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--loaded-crops", type=int, default=4, help="0 skips the loaded mode")
     p.add_argument("--inter-op", action="store_true")
+    p.add_argument("--inter-op-crops", type=int, default=4, help="crops of the inter-op frame")
     p.add_argument("--no-render", action="store_true", help="point z-buffer instead of GL")
     p.add_argument(
         "--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -317,7 +320,8 @@ def main(argv: list[str] | None = None) -> dict:
             objects["mug"], "poisson", "fourier", args.samples, renderer, args.seed
         )
         rng = np.random.default_rng(args.seed + 77)
-        crops = [scene.crop(rng, **CONDITIONS["sharp"]["crop"]) for _ in range(4)]
+        spec = CONDITIONS["sharp"]["crop"]
+        crops = [scene.crop(rng, **spec) for _ in range(args.inter_op_crops)]
         out["inter_op"] = _inter_op(configs["default"], scene, crops, device)
         out["inter_op"]["load_average"] = os.getloadavg()[0]
         print("inter-op:", out["inter_op"])

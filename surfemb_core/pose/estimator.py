@@ -717,11 +717,12 @@ class PoseEstimator:
             cfg.chunk_pixels, cfg.chunk_keys,
         )  # fmt: skip
 
-        def run(R, t, n_points):
+        def run(R, t, n_points, max_iter, hess=None, info=None):
             out = refine_pose(
                 R, t, queries, pc.points, pc.normals, pc.keys, obs.K_crop, diameter,
-                cfg.refine_max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, n_points,
+                max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, n_points,
                 cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys, image=image, valid=valid,
+                hess_inv0=hess, info=info, outlier=cfg.refine_outlier,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None
@@ -735,12 +736,13 @@ class PoseEstimator:
                 hyps, cfg.refine_top_k, cfg.distinct_angle_deg,
                 cfg.distinct_translation * diameter,
             )  # fmt: skip
-            poses, lls, firsts = [], [], []
+            poses, lls, firsts, hess = [], [], [], []
             for i in top:
                 Ri, ti = hyps.R_cam_obj[i].copy(), hyps.t_cam_obj[i].copy()
-                ll_i, first = -math.inf, None
+                ll_i, first, info = -math.inf, None, {}
                 for _ in range(cfg.refine_explore_rounds):
-                    out = run(Ri, ti, cfg.refine_explore_points)
+                    out = run(Ri, ti, cfg.refine_explore_points, cfg.refine_explore_iter,
+                              info.get("hess_inv"), info)  # fmt: skip
                     if out is None:
                         break
                     Ri, ti, a, ll_i = out
@@ -748,6 +750,7 @@ class PoseEstimator:
                 poses.append((Ri, ti))
                 lls.append(ll_i)
                 firsts.append(first)
+                hess.append(info.get("hess_inv"))
             if cfg.refine_select == "score":
                 vals = scorer.rescore(np.stack([p[0] for p in poses]),
                                       np.stack([p[1] for p in poses]))  # fmt: skip
@@ -758,7 +761,12 @@ class PoseEstimator:
             chosen = top[j]
             R, t = poses[j]
             ll0 = firsts[j]
-        out = run(R, t, cfg.refine_max_points)
+            h0 = hess[j]
+        else:
+            h0 = None
+        # polish: the visible surface re-selected at the refined pose, more points; BFGS
+        # starts from the exploration's curvature estimate
+        out = run(R, t, cfg.refine_max_points, cfg.refine_max_iter, h0)
         if out is None:
             if ll0 is None:
                 return R, t, None, False, chosen, cand_out

@@ -60,6 +60,11 @@ class RefineProblem:
         K: (3, 3) float64 crop intrinsics.
         h, w: crop size.
         scale: rotation parameter scale (object radius, mm).
+        outlier: robust objective: each point's likelihood is the mixture
+            ``(1 - outlier) p(c | q) + outlier / n_keys`` (0: the plain mean log-likelihood).
+            Points whose correspondence is worse than uniform (occluders, confident noise)
+            then stop pulling the pose.
+        n_keys: |S| of that uniform component.
     """
 
     y: torch.Tensor
@@ -70,6 +75,8 @@ class RefineProblem:
     h: int
     w: int
     scale: float
+    outlier: float = 0.0
+    n_keys: int = 1
 
     def _forward(self, theta: np.ndarray):
         """Per-point log-likelihood f (n,), rotated offsets a (n, 3), df/dX (n, 3)."""
@@ -111,6 +118,12 @@ class RefineProblem:
         """Negative mean log-likelihood and its gradient w.r.t. the 6 parameters."""
         f, a, gX = self._forward(theta)
         n = f.shape[0]
+        if self.outlier > 0:
+            lin = f + math.log1p(-self.outlier)
+            lout = math.log(self.outlier / self.n_keys)
+            wgt = torch.sigmoid(lin - lout)  # d f_robust / d f
+            f = torch.logaddexp(lin, torch.full_like(lin, lout))
+            gX = gX * wgt[:, None]
         g_t = gX.sum(dim=0).cpu().numpy()
         g_w = torch.linalg.cross(a, gX).sum(dim=0).cpu().numpy()
         g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale
@@ -292,6 +305,9 @@ def refine_pose(
     precondition: bool = False,
     image: torch.Tensor | None = None,
     valid: torch.Tensor | None = None,
+    hess_inv0: np.ndarray | None = None,
+    info: dict | None = None,
+    outlier: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -309,6 +325,13 @@ def refine_pose(
         image: optional precomputed :func:`refinement_image` (shared by the refinements of a
             crop); by default it is computed around the visible points' projections.
         valid: optional (H, W) bool; points projecting where it is False are left out.
+        hess_inv0: optional (6, 6) initial inverse Hessian for BFGS (for example the final
+            one of a previous refinement of the same crop from nearby: the objective is a
+            mean, so its curvature does not depend on the number of points).
+        info: optional dict, filled with ``hess_inv`` (6, 6), ``nit`` and ``n_points``.
+        outlier: weight of the uniform outlier component of the robust objective
+            (:class:`RefineProblem`; 0 = the authors' objective). The returned
+            log-likelihoods are those of the objective used.
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_rounds``).
@@ -350,11 +373,19 @@ def refine_pose(
         h=h,
         w=w,
         scale=0.5 * diameter,
+        outlier=float(outlier),
+        n_keys=int(keys.shape[0]),
     )
     theta0 = np.zeros(6)
     f0, _ = prob.objective(theta0)
     options: dict = {"maxiter": max_iter, "gtol": gtol}
-    if precondition and method == "BFGS":
+    if hess_inv0 is not None and method == "BFGS":
+        Hi = np.asarray(hess_inv0, dtype=np.float64)
+        if Hi.shape == (6, 6) and np.all(np.isfinite(Hi)):
+            Hi = 0.5 * (Hi + Hi.T)
+            if np.linalg.eigvalsh(Hi).min() > 0:
+                options["hess_inv0"] = Hi
+    elif precondition and method == "BFGS":
         F = prob.fisher()
         F = 0.5 * (F + F.T) + 1e-3 * max(float(np.trace(F)) / 6.0, 1e-12) * np.eye(6)
         if np.all(np.isfinite(F)):
@@ -367,4 +398,6 @@ def refine_pose(
     R, t = prob.pose(theta, R0, t0)
     f1 = min(float(res.fun), f0) if np.isfinite(res.fun) else f0
     logger.debug("refine: %d points, %d iterations, %d evaluations", len(vis), res.nit, res.nfev)
+    if info is not None:
+        info.update(hess_inv=getattr(res, "hess_inv", None), nit=int(res.nit), n_points=len(vis))
     return R, t, -f0, -f1

@@ -39,6 +39,12 @@ def test_frozen():
         {"refine_max_iter": -1},
         {"depth_keep": 0.0},
         {"min_mask_prob": 1.0},
+        {"refine_select": "best"},
+        {"refine_select": 1},
+        {"refine_top_k": 0},
+        {"hypothesis_keys": -1},
+        {"prior_n_samples": 0},
+        {"batch_workers": 0},
     ],
 )
 def test_invalid_values_raise(kw):
@@ -49,3 +55,15 @@ def test_invalid_values_raise(kw):
 def test_fast_is_valid():
     f = EstimatorConfig.fast()
     assert f.n_samples < EstimatorConfig().n_samples
+
+
+def test_authors_configuration():
+    a = EstimatorConfig.authors()
+    assert a.score_all and a.refine_top_k == 1 and a.hypothesis_keys == 0
+    assert not a.span_of_mask and not a.small_object_window
+    assert (a.gamma, a.n_samples, a.max_scored) == (1.5, 10_000, 1_000)
+    assert EstimatorConfig.authors(n_samples=10).n_samples == 10
+
+
+def test_one_thread_by_default():
+    assert EstimatorConfig().num_threads == 1

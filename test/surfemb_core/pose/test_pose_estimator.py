@@ -257,6 +257,26 @@ def test_top_k_refinement_records_candidates(mug):
     assert vals[idx.index(r.refined_from)] == max(vals)
 
 
+def test_small_object_window(mug):
+    """A 36 px mug in a 224 px crop: the authors' rules prune every true pose; the window works."""
+    c = mug.crop(np.random.default_rng(15), span=36 / 224, band=0.0)
+    kw = dict(n_samples=2_000, max_scored=200, refine_max_iter=20)
+    g = torch.Generator().manual_seed(0)
+    r = PoseEstimator(EstimatorConfig(**kw)).estimate(c.obs, mug.surface, g)
+    assert r.pose is not None, r.failure
+    assert _mssd(r.pose, c.pose, mug.verts) < 0.1 * mug.obj.diameter
+    a = PoseEstimator(EstimatorConfig.authors(**kw)).estimate(
+        c.obs, mug.surface, torch.Generator().manual_seed(0)
+    )
+    assert a.pose is None or _mssd(a.pose, c.pose, mug.verts) > 0.1 * mug.obj.diameter
+
+
+def test_valid_mask_shape_is_checked(mug):
+    c = mug.crop(np.random.default_rng(16))
+    with pytest.raises(ShapeError):
+        CropObservation(c.obs.mask_logits, c.obs.queries, c.obs.K_crop, valid=np.ones((3, 3)))
+
+
 def test_prior_type_is_checked(mug):
     c = mug.crop(np.random.default_rng(14))
     with pytest.raises(ShapeError):
@@ -341,7 +361,8 @@ def test_zbuffer_matches_naive():
     assert float((fast == idx).float().mean()) > 0.999  # ties of 15-bit depth steps aside
 
 
-def test_refinement_gradient_matches_finite_differences(mug):
+@pytest.mark.parametrize("outlier", [0.0, 0.1])
+def test_refinement_gradient_matches_finite_differences(mug, outlier):
     from surfemb_core.pose.refine import RefineProblem
 
     g = torch.Generator().manual_seed(0)
@@ -353,6 +374,7 @@ def test_refinement_gradient_matches_finite_differences(mug):
         y=y, centroid=torch.tensor([0.0, 0.0, 400.0], dtype=torch.float64),
         keys=torch.randn(50, e + 1, generator=g, dtype=torch.float64), image=img,
         K=np.array([[200.0, 0, 19.5], [0, 200, 19.5], [0, 0, 1]]), h=h, w=w, scale=30.0,
+        outlier=outlier, n_keys=3,
     )  # fmt: skip
     theta = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 1.0])
     f, grad = prob.objective(theta)
