@@ -330,9 +330,9 @@ def replay_bag(cfg: ReplayConfig, pipeline_factory: Callable | None = None,
             from tqdm import tqdm
 
             bar = tqdm(total=len(todo), desc=f"replay ({cfg.mode})", unit="frame")
-        t0 = time.perf_counter()
         with _sigterm_as_interrupt():
-            backend.start()
+            backend.start()  # loading the pipeline / starting the graph: not in frames/s
+            t0 = time.perf_counter()
             for frame, outputs in backend.run(todo):
                 if outputs is None:  # realtime: dropped by the node
                     summary.dropped += 1
