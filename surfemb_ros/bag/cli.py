@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--topics", type=Path, default=None, help="topic mapping YAML")
     r.add_argument("--fresh", action="store_true", help="start over instead of resuming")
     r.add_argument("--timeout", type=float, default=300.0,
-                   help="seconds to wait for the node's answer to one frame (default 300)")
+                   help="seconds the node may sit idle without answering a frame (default 300;"
+                        " a node still estimating is waited for)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     r.add_argument("--no-progress", action="store_true")
 

@@ -246,9 +246,12 @@ class DdsBackend:
                     self.warnings.append(f"frame {f.key}: the node skipped it (see its "
                                          "warnings); no poses")
                     break
-                if time.monotonic() > deadline:
+                if not node.idle():  # still estimating: a slow frame, not a lost one
+                    deadline = time.monotonic() + self.cfg.frame_timeout_s
+                elif time.monotonic() > deadline:
                     raise BagError(f"the node did not answer frame {f.key} (stamp "
-                                   f"{f.stamp_ns} ns) within {self.cfg.frame_timeout_s:.0f} s")
+                                   f"{f.stamp_ns} ns): idle for {self.cfg.frame_timeout_s:.0f}"
+                                   " s after it")
                 with self._cv:
                     self._cv.wait(timeout=0.01)
             self._wait_complete(f)

@@ -76,7 +76,8 @@ class ReplayConfig:
         params: extra parameter overrides (name -> value), applied after the file.
         topics: the bag's topic mapping.
         fresh: start over instead of resuming.
-        frame_timeout_s: DDS: how long to wait for the node's answer to a frame.
+        frame_timeout_s: DDS: how long the node may sit idle without answering a frame (a
+            node still estimating is waited for however long it takes).
         rate_scale: realtime: playback speed (1 = the recorded rate).
         evaluate: write ``eval.json`` when the bag has ground truth.
     """
