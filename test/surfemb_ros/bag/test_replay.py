@@ -115,3 +115,25 @@ def test_dds_equals_offline_equals_core(tiny_scenes, tiny_bag, oracle_factory, t
                                     params=fast_params), pipeline_factory=oracle_factory)
     assert again.processed == 0 and again.resumed == 3
     _same(_rows(tmp_path / "dds" / "results.csv"), dds, atol_mm=0.0)
+
+
+def test_realtime_counts_drops(tiny_bag, oracle_factory, tmp_path, fast_params):
+    """--realtime publishes at the recorded rate (10 Hz) without waiting: the node is slower
+    than 10 frames/s here, keeps the newest frame, and the frames it skipped are counted as
+    dropped; the frames it answered have the poses the offline replay gives them."""
+    from surfemb_ros.bag.replay import ReplayConfig, replay_bag
+
+    rt = replay_bag(ReplayConfig(bag=tiny_bag, out=tmp_path / "rt", mode="realtime",
+                                 params=fast_params), pipeline_factory=oracle_factory)
+    replay_bag(ReplayConfig(bag=tiny_bag, out=tmp_path / "off", mode="offline",
+                                  params=fast_params), pipeline_factory=oracle_factory)
+    assert rt.processed == 3 and rt.dropped >= 1 and rt.dropped < 3
+    a, b = _rows(tmp_path / "rt" / "results.csv"), _rows(tmp_path / "off" / "results.csv")
+    answered = {(r.scene_id, r.im_id) for r in a}
+    assert answered and len(answered) <= 3 - rt.dropped
+    _same(a, [r for r in b if (r.scene_id, r.im_id) in answered], atol_mm=0.0)
+    assert json_dropped(tmp_path / "rt") == rt.dropped
+
+
+def json_dropped(out):
+    return json.loads((out / "replay.json").read_text())["dropped"]
