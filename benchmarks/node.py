@@ -7,8 +7,8 @@ waits for its ``~/detections``). Per frame:
 * latency = ``~/detections`` received by the driver - frame published by the driver;
 * core = ``FramePipeline.process`` wall time inside the node (``FrameResult.timings``);
 * overhead = latency - core: DDS in and out, synchronisation, message conversion, outputs
-  (detections, poses, pose topics, markers, /tf, /diagnostics; the overlay is not drawn since
-  nobody subscribes).
+  (detections, poses, pose topics, /tf, /diagnostics; markers and the overlay are not built
+  since only ``~/detections`` has a subscriber, as with a typical downstream node).
 
 The pipeline is the oracle test seam (``surfemb_ros.testing.OracleFactory``: no trained network,
 so the core's time is the estimator's), small crops and a cheap estimator setting.
@@ -102,7 +102,9 @@ def _graph(params):
     from surfemb_ros.testing import NodeGraph, OracleFactory
 
     # one executor thread, as the console script spins (inference has its own thread)
-    g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor_threads=1)
+    # a downstream node takes ~/detections (markers and the overlay are built only for viewers)
+    g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor_threads=1,
+                  record=("detections",))
     assert g.change_state(label="configure").success, "configure failed"
     assert g.change_state(label="activate").success, "activate failed"
     assert g.wait_connected(), "driver and node did not connect"

@@ -7,8 +7,8 @@ Topics (inputs relative, so they can be remapped; outputs in the node's private 
   ``depth`` (``sensor_msgs/Image`` 16UC1 mm or 32FC1 m, registered to ``image``);
 * out: ``~/detections`` (``vision_msgs/Detection3DArray``), ``~/poses``
   (``geometry_msgs/PoseArray``), ``~/pose/<object name>`` (``geometry_msgs/PoseStamped``),
-  ``~/markers`` (``visualization_msgs/MarkerArray``), ``~/debug/overlay`` (``Image``, drawn only
-  while subscribed), ``/tf`` (``tf2_msgs/TFMessage``), ``/diagnostics``.
+  ``~/markers`` (``visualization_msgs/MarkerArray``), ``~/debug/overlay`` (``Image``; both built
+  only while subscribed), ``/tf`` (``tf2_msgs/TFMessage``), ``/diagnostics``.
 
 Every output carries the colour image's header (stamp, optical frame) and metres.
 
@@ -537,7 +537,7 @@ class SurfEmbNode(LifecycleNode):
             pub = self._pose_pubs.get(oid)
             if pub is not None:
                 pub.publish(conv.pose_stamped(inst.pose, header))
-        if "markers" in pubs:
+        if "markers" in pubs and pubs["markers"].get_subscription_count() > 0:
             from surfemb_ros.markers import markers
 
             pubs["markers"].publish(markers(res, header, names, pipe.meshes))

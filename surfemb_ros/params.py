@@ -130,8 +130,8 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "(seconds of stamp time) does not seed the next frame", (0.0, 3600.0)),
     ParamSpec("publish_pose_topics", True, "publish ~/pose/<object name> (PoseStamped, the "
               "best instance of each object)", read_only=True),
-    ParamSpec("publish_markers", True, "publish ~/markers (MarkerArray: meshes and labels)",
-              read_only=True),
+    ParamSpec("publish_markers", True, "publish ~/markers (MarkerArray: meshes and labels; "
+              "built only while it has a subscriber)", read_only=True),
     ParamSpec("publish_overlay", True, "publish ~/debug/overlay (only while it has a "
               "subscriber)", read_only=True),
     ParamSpec("publish_tf", True, "publish object frames <object name>_<instance> on /tf",

@@ -136,6 +136,8 @@ class NodeGraph:
         input_reliable: publish the inputs with reliable QoS (else best effort).
         executor_threads: threads of the executor (1: a single-threaded executor, as the
             console script uses).
+        record: the outputs to subscribe to (default: all; a benchmark may take only
+            ``("detections",)``, as a typical downstream node does).
 
     Attributes:
         node: the ``SurfEmbNode``.
@@ -146,7 +148,7 @@ class NodeGraph:
     def __init__(self, pipeline_factory: Callable, parameters: Mapping | None = None,
                  node_name: str = "surfemb_node", input_reliable: bool = True,
                  pose_topics: tuple[str, ...] = (), namespace: str = "",
-                 executor_threads: int = 3):
+                 executor_threads: int = 3, record: tuple[str, ...] | None = None):
         check_environment()
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
@@ -165,7 +167,7 @@ class NodeGraph:
                                         namespace=self.ns or None)
         self.received: dict[str, list] = defaultdict(list)
         self._lock = threading.Lock()
-        self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics)
+        self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics, record)
         if executor_threads > 1:
             self.executor = MultiThreadedExecutor(num_threads=executor_threads,
                                                   context=self.context)
@@ -183,7 +185,7 @@ class NodeGraph:
             name="node_graph_spin", daemon=True)
         self._thread.start()
 
-    def _make_io(self, name: str, reliable: bool, pose_topics) -> None:
+    def _make_io(self, name: str, reliable: bool, pose_topics, record=None) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseArray, PoseStamped
         from rcl_interfaces.msg import Log
@@ -215,6 +217,8 @@ class NodeGraph:
         except ImportError:  # pragma: no cover
             pass
         self.subs = []
+        if record is not None:
+            outs = [o for o in outs if o[0] in record]
         for key, typ, topic in outs:
             q = qout
             if key == "rosout":

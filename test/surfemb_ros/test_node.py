@@ -312,11 +312,12 @@ def test_every_bad_input_warns_and_the_node_keeps_answering(graph, frame):
         assert graph.wait_for(lambda t=text, n=n_log: any(
             t in x for x in graph.rosout_texts()[n:]), 10), (name, graph.rosout_texts()[n_log:])
         # still serving: a valid frame right after gets its pose
-        n_out = graph.count("detections")
+        # (frames whose depth is unusable are still estimated from colour: they answer too)
         graph.publish(frame_messages(one, sec + 1, 0))
-        assert graph.wait_for(lambda n=n_out: graph.count("detections") > n, 60), name
-        last = graph.messages("detections")[-1]
-        assert last.header.stamp.sec == sec + 1 and len(last.detections) == 1, name
+        assert graph.wait_for(lambda s=sec + 1: any(
+            m.header.stamp.sec == s for m in graph.messages("detections")[-3:]), 60), name
+        last = [m for m in graph.messages("detections") if m.header.stamp.sec == sec + 1][-1]
+        assert len(last.detections) == 1, name
         sec += 2
 
 
