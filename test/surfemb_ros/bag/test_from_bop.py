@@ -175,6 +175,18 @@ def test_from_bop_cli_and_info(tiny_scenes, tmp_path, capsys):
     assert main(["bag", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "ground truth: yes" in text and "/cam/rgb" in text and "best_effort" in text
+    # the bare MCAP file of the bag (read with mcap, not rosbags): same topics and counts
+    assert main(["bag", "info", str(out / "b.mcap"), "--json"]) == 0
+    bare = json.loads(capsys.readouterr().out)
+    assert bare["kind"] == "mcap" and bare["messages"] == d["messages"] == 8
+    assert {t["name"]: t["count"] for t in bare["topics"]} == {
+        t["name"]: t["count"] for t in d["topics"]}
+    from surfemb_ros.bag.frames import read_frames
+    from surfemb_ros.bag.io import open_bag
+    from surfemb_ros.bag.topics import load_topic_map
+
+    fs = read_frames(open_bag(out / "b.mcap"), load_topic_map(topics))
+    assert len(fs.frames) == 2 and fs.has_ground_truth
     # the output folder exists: refused in one line
     assert main(["bag", "from-bop", "--dataset", str(root), "--out", str(out),
                  "--gt-boxes", "--no-progress"]) == 1
