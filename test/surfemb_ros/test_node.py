@@ -408,9 +408,16 @@ def test_fuzz_2000_malformed_messages_then_one_valid_frame(graph, oracle, frame)
     def num():
         return float(rng.choice(weird)) if rng.random() < 0.3 else float(rng.normal(0, 300))
 
+    clock = {"i": 0}
+
     def header(m):
-        m.header.stamp.sec = int(rng.integers(0, 1000))
-        m.header.stamp.nanosec = int(rng.integers(0, 10**9))
+        # mostly shared, increasing stamps (so that malformed sets do form frames and reach
+        # the conversion and the pipeline), sometimes a random one (clock jumps, sync resets)
+        if rng.random() < 0.1:
+            m.header.stamp.sec = int(rng.integers(0, 1000))
+            m.header.stamp.nanosec = int(rng.integers(0, 10**9))
+        else:
+            m.header.stamp.sec, m.header.stamp.nanosec = 1000 + clock["i"] // 6, 0
         m.header.frame_id = "cam"
 
     def image():
@@ -453,8 +460,10 @@ def test_fuzz_2000_malformed_messages_then_one_valid_frame(graph, oracle, frame)
         return m
 
     makers = {"image": image, "camera_info": info, "detections": dets, "depth": image}
+    f0 = graph.node.counters["frames_received"]
     topics = list(makers)
     for i in range(2000):
+        clock["i"] = i
         t = topics[int(rng.integers(0, 4))]
         graph.pubs[t].publish(makers[t]())
         if i % 100 == 99:
@@ -465,6 +474,8 @@ def test_fuzz_2000_malformed_messages_then_one_valid_frame(graph, oracle, frame)
     assert graph._thread.is_alive() and graph.node._worker.is_alive()
     received = sum(graph.node.counters[f"received_{t}"] for t in topics)
     assert received > 1000, dict(graph.node.counters)  # most fuzz messages reached the node
+    formed = graph.node.counters["frames_received"] - f0
+    assert formed >= 20, dict(graph.node.counters)  # and many formed frames to convert
     # one valid frame: the exact answer of the core
     n_out = graph.count("detections")
     msgs = frame_messages(frame, 5000, 42)
