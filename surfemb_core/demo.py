@@ -190,7 +190,7 @@ class DemoSummary:
             f"demo: {self.n_images} held-out test images, {self.n_crops} objects "
             f"(GT boxes), {self.n_poses} poses, {how}; checkpoint {self.checkpoint}",
             f"  time per image: {self.mean_time_per_image_s:.2f} s (frame in -> poses out); "
-            f"replay {self.frames_per_s:.2f} frames/s; whole demo {self.wall_s:.0f} s",
+            f"replay {self.frames_per_s:.3g} frames/s; whole demo {self.wall_s:.0f} s",
             f"  AR {f(e.get('bop19_average_recall'))}  (VSD {f(e.get('bop19_average_recall_vsd'))}"
             f", MSSD {f(e.get('bop19_average_recall_mssd'))}, "
             f"MSPD {f(e.get('bop19_average_recall_mspd'))}),  ADD(-S) recall "
@@ -419,14 +419,15 @@ def run_demo(config: DemoConfig = DemoConfig(), progress: bool = False,
                f"{'RGB-D' if config.use_depth else 'RGB'}, "
                f"{params['estimator.n_samples']} hypotheses, device {config.device}")
     rep = replay_bag(ReplayConfig(bag=in_bag, out=out, mode=mode, params=params, fresh=True),
-                     pipeline_factory=config.pipeline_factory, progress=progress, echo=None)
+                     pipeline_factory=config.pipeline_factory, progress=progress,
+                     echo=lambda _: None)  # the demo prints the table itself
     files.update({"results": rep.files["results"], "bag": rep.files["bag"]})
     times["replay"] = time.perf_counter() - t
     results = read_results_csv(out / "results.csv")
     n_crops = sum(1 for k in images for i in split.gt_info(*k)
                   if i.visib_fract >= 0.1 and i.px_count_visib > 0)  # the GT boxes
     _say(echo, f"      {rep.processed} frames, {n_crops} detections, "
-               f"{len(results)} poses, {rep.fps:.2f} frames/s")
+               f"{len(results)} poses, {rep.fps:.3g} frames/s")
 
     # 4. evaluation (done by the replay against the bag's ground truth)
     _say(echo, "[4/5] evaluation: BOP19 AR (VSD, MSSD, MSPD) and ADD(-S)")
