@@ -209,9 +209,9 @@ def heldout_ar(model_path: Path, root: Path, split: str, out_dir: Path, seed: in
             "infer_cpu_s": round(infer_cpu, 1)}
 
 
-def _measure(model_path: Path, heldout: Path, out_dir: Path, args) -> dict:
+def _measure(model_path: Path, heldout: Path, out_dir: Path, args, name: str) -> dict:
     m = heldout_infonce(model_path, heldout, "test", args.val_crops)
-    if not args.no_ar:
+    if not args.no_ar and (args.ar_recipes is None or name in args.ar_recipes.split(",")):
         m.update(heldout_ar(model_path, heldout, "test", out_dir, args.seed + 1))
     m["load_avg_measure"] = round(os.getloadavg()[0], 2)
     return m
@@ -254,6 +254,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--scratch", action="store_true", help="train from random weights")
     p.add_argument("--init", type=Path, default=ASSETS / "checkpoints" / "demo_small.pt")
     p.add_argument("--no-ar", action="store_true", help="held-out InfoNCE only")
+    p.add_argument("--ar-recipes", help="comma-separated recipes that also get AR (default "
+                   "all; AR costs about 40 CPU s per image on a loaded 2-core machine)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -297,7 +299,7 @@ def main(argv: list[str] | None = None) -> dict:
             row.update(steps=0, cpu_min=0.0, wall_min=0.0,
                        load_avg_start=round(os.getloadavg()[0], 2))
             model_path = init
-        row.update(_measure(model_path, heldout, run_dir / "heldout", args))
+        row.update(_measure(model_path, heldout, run_dir / "heldout", args, name))
         rows.append(row)
         print(json.dumps(row), flush=True)
     table = _table(rows)
