@@ -211,8 +211,9 @@ class DdsBackend:
 
         with self._cv:
             items = self._by_stamp.pop(f.stamp_ns, [])
-            extra = [x for x in self._unstamped if x[2] >= t_pub]
-            self._unstamped = [x for x in self._unstamped if x[2] < t_pub]
+            # unstamped outputs (diagnostics, on the node's clock) since the last frame,
+            # including those of the node's activation before the first frame
+            extra, self._unstamped = self._unstamped, []
         det = next((m for t, m, _ in items if t == self.detections_topic), None)
         t_det = next((a for t, _, a in items if t == self.detections_topic), time.perf_counter())
         seconds = t_det - t_pub
