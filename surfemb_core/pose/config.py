@@ -92,8 +92,12 @@ class EstimatorConfig:
         refine_top_k: refine the best hypothesis and the next ``refine_top_k - 1`` distinct
             ones (each ``refine_explore_rounds`` times with ``refine_explore_points`` points),
             keep the best by ``refine_select``, then refine the winner once more with the
-            visible surface re-selected and ``refine_max_points`` points. 1: only the best
-            hypothesis is refined, once (the authors).
+            visible surface re-selected and ``refine_max_points`` points. 1 (default): only
+            the best hypothesis is refined, once (as the authors). Measured on the benchmark
+            family (3 crops per condition, load 8-15): top 3 gave the same recall overall
+            (9.7 against 10.0 summed over 12 conditions) at about 20 % more CPU time, better
+            on the overlapping-parts and confident-mask conditions, worse on the symmetric can
+            (the re-scored criterion cannot rank poses of a rotationally symmetric object).
         refine_explore_rounds: refinements of each candidate in the exploration (each
             re-selects the visible surface at the previous result).
         refine_explore_points: visible surface points per exploration refinement.
@@ -150,7 +154,7 @@ class EstimatorConfig:
     hypothesis_keys: int = 0
     span_of_mask: bool = True
     small_object_window: bool = True
-    refine_top_k: int = 3
+    refine_top_k: int = 1
     refine_explore_rounds: int = 1
     refine_explore_points: int = 1_500
     refine_explore_iter: int = 15

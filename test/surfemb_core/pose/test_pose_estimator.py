@@ -258,17 +258,20 @@ def test_top_k_refinement_records_candidates(mug):
 
 
 def test_small_object_window(mug):
-    """A 36 px mug in a 224 px crop: the authors' rules prune every true pose; the window works."""
+    """A 36 px mug in a 224 px crop: the authors' rules prune every true pose; the window works.
+
+    MSPD is the measure here: 1 px of a 36 px silhouette is 3 % of the depth (MSSD 0.2 d).
+    """
     c = mug.crop(np.random.default_rng(15), span=36 / 224, band=0.0)
     kw = dict(n_samples=2_000, max_scored=200, refine_max_iter=20)
     g = torch.Generator().manual_seed(0)
     r = PoseEstimator(EstimatorConfig(**kw)).estimate(c.obs, mug.surface, g)
     assert r.pose is not None, r.failure
-    assert _mssd(r.pose, c.pose, mug.verts) < 0.1 * mug.obj.diameter
+    assert _mspd(r.pose, c.pose, c.obs.K_crop, mug.verts) < 3.0
     a = PoseEstimator(EstimatorConfig.authors(**kw)).estimate(
         c.obs, mug.surface, torch.Generator().manual_seed(0)
     )
-    assert a.pose is None or _mssd(a.pose, c.pose, mug.verts) > 0.1 * mug.obj.diameter
+    assert a.pose is None or _mspd(a.pose, c.pose, c.obs.K_crop, mug.verts) > 3.0
 
 
 def test_valid_mask_shape_is_checked(mug):
