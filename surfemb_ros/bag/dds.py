@@ -256,6 +256,7 @@ class DdsBackend:
                 with self._cv:
                     self._cv.wait(timeout=0.01)
             self._wait_complete(f)
+            self._flush_diagnostics()
             yield f, self._collect(f, t_pub)
 
     def expected_topics(self, det_msg) -> set[str]:
@@ -299,6 +300,21 @@ class DdsBackend:
                     self.warnings.append(f"frame {f.key}: outputs {sorted(want - have)} did "
                                          f"not arrive within {timeout:.0f} s")
                     return
+                self._cv.wait(timeout=0.01)
+
+    def _flush_diagnostics(self, timeout: float = 2.0) -> None:
+        """Have the node publish its diagnostics now and wait for them to arrive, so that each
+        answered frame carries them into the output bag (the node itself publishes them at
+        most every ``diagnostics_period``, which a fast replay can finish within)."""
+        def count() -> int:
+            return sum(1 for t, _, _ in self._unstamped if t == "/diagnostics")
+
+        with self._cv:
+            n0 = count()
+        self.node._publish_diagnostics(force=True)
+        t0 = time.monotonic()
+        with self._cv:
+            while count() <= n0 and time.monotonic() - t0 < timeout:
                 self._cv.wait(timeout=0.01)
 
     def _settle(self) -> None:

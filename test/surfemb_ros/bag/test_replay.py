@@ -118,13 +118,15 @@ def test_dds_equals_offline_equals_core(tiny_scenes, tiny_bag, oracle_factory, t
 
 
 def test_realtime_counts_drops(tiny_bag, oracle_factory, tmp_path, fast_params):
-    """--realtime publishes at the recorded rate (10 Hz) without waiting: the node is slower
-    than 10 frames/s here, keeps the newest frame, and the frames it skipped are counted as
-    dropped; the frames it answered have the poses the offline replay gives them."""
+    """--realtime publishes at the recorded rate without waiting (here 50 x the bag's 10 Hz,
+    so that the node is slower than the stream on any machine): the node keeps the newest
+    frame, the frames it skipped are counted as dropped, and the frames it answered have the
+    poses the offline replay gives them."""
     from surfemb_ros.bag.replay import ReplayConfig, replay_bag
 
     rt = replay_bag(ReplayConfig(bag=tiny_bag, out=tmp_path / "rt", mode="realtime",
-                                 params=fast_params), pipeline_factory=oracle_factory)
+                                 params=fast_params, rate_scale=50.0),
+                    pipeline_factory=oracle_factory)
     replay_bag(ReplayConfig(bag=tiny_bag, out=tmp_path / "off", mode="offline",
                                   params=fast_params), pipeline_factory=oracle_factory)
     assert rt.processed == 3 and rt.dropped >= 1 and rt.dropped < 3
