@@ -252,6 +252,27 @@ def denominator_image(
     return out
 
 
+def projection_box(px: torch.Tensor, py: torch.Tensor, h: int, w: int
+                   ) -> tuple[int, int, int, int]:
+    """The crop region the refinement objective can reach: the projections' bounding box plus
+    a margin of 10 % of the crop side (at least 4 px), clipped to the crop.
+
+    Args:
+        px, py: (N,) projected x and y of the visible surface points, crop pixels.
+        h, w: crop height and width, pixels.
+
+    Returns:
+        (x0, y0, x1, y1) inclusive pixel bounds.
+    """
+    margin = max(4, int(0.1 * max(h, w)))
+    return (
+        int(max(0, math.floor(float(px.min())) - margin)),
+        int(max(0, math.floor(float(py.min())) - margin)),
+        int(min(w - 1, math.ceil(float(px.max())) + margin)),
+        int(min(h - 1, math.ceil(float(py.max())) + margin)),
+    )
+
+
 def refinement_image(
     queries: torch.Tensor,
     keys: torch.Tensor,
@@ -352,13 +373,7 @@ def refine_pose(
     px = (K[0, 0] * cam[:, 0] + K[0, 1] * cam[:, 1]) / z + K[0, 2]
     py = K[1, 1] * cam[:, 1] / z + K[1, 2]
     if image is None:
-        margin = max(4, int(0.1 * max(h, w)))
-        box = (
-            int(max(0, math.floor(float(px.min())) - margin)),
-            int(max(0, math.floor(float(py.min())) - margin)),
-            int(min(w - 1, math.ceil(float(px.max())) + margin)),
-            int(min(h - 1, math.ceil(float(py.max())) + margin)),
-        )
+        box = projection_box(px, py, h, w)
         image = refinement_image(
             queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys
         )

@@ -82,7 +82,12 @@ from scipy.spatial.transform import Rotation
 from surfemb_core.errors import ConfigError, ShapeError
 from surfemb_core.geometry.pose import Pose
 from surfemb_core.pose.config import EstimatorConfig
-from surfemb_core.pose.refine import RefineProblem, denominator_image, visible_points
+from surfemb_core.pose.refine import (
+    RefineProblem,
+    denominator_image,
+    projection_box,
+    visible_points,
+)
 from surfemb_core.pose.types import CropObservation, ObjectSurface, PoseEstimate
 
 __all__ = [
@@ -388,13 +393,7 @@ def build_likelihood(
     px = (K[0, 0] * cam[:, 0] + K[0, 1] * cam[:, 1]) / z + K[0, 2]
     py = K[1, 1] * cam[:, 1] / z + K[1, 2]
     n_eff = int(torch.unique(px.round().long() * (h + w + 1) + py.round().long()).numel())
-    margin = max(4, int(0.1 * max(h, w)))
-    box = (
-        int(max(0, math.floor(float(px.min())) - margin)),
-        int(max(0, math.floor(float(py.min())) - margin)),
-        int(min(w - 1, math.ceil(float(px.max())) + margin)),
-        int(min(h - 1, math.ceil(float(py.max())) + margin)),
-    )
+    box = projection_box(px, py, h, w)
     lse = denominator_image(
         queries, keys, box, cfg.refine_norm_keys, cfg.refine_norm_stride, cfg.chunk_pixels,
         cfg.chunk_keys,
