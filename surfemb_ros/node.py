@@ -267,18 +267,19 @@ class SurfEmbNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._stop_worker()
-        self._destroy_io()
-        self._release()
-        self._state = "finalized"
+        self._teardown("finalized")
         return TransitionCallbackReturn.SUCCESS
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown("unconfigured")
+        return TransitionCallbackReturn.SUCCESS
+
+    def _teardown(self, next_state: str) -> None:
+        """Stop the worker, drop subscriptions and publishers, free the pipeline (GPU too)."""
         self._stop_worker()
         self._destroy_io()
         self._release()
-        self._state = "unconfigured"
-        return TransitionCallbackReturn.SUCCESS
+        self._state = next_state
 
     def _release(self) -> None:
         dev = getattr(self.pipeline, "device", "cpu")
