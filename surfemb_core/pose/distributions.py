@@ -11,6 +11,11 @@ from __future__ import annotations
 import torch
 
 BLOCK = 64  # keys per sampling block
+# Logits relative to a pixel's reference are clamped here before ``exp``: torch's vectorised
+# ``exp`` takes a scalar slow path (measured 40-60x slower) for arguments below about -88, and
+# sharp distributions put most keys there. exp(-58) = 6e-26 per key (x 75,000 keys) is far
+# below float32 resolution of a sum that is >= 1, and 1.5 x -58 stays above -88.
+EXP_FLOOR = -58.0
 
 
 def augment_keys(keys: torch.Tensor) -> torch.Tensor:
@@ -31,6 +36,31 @@ def augment_keys(keys: torch.Tensor) -> torch.Tensor:
     return out
 
 
+REF_STRIDE = 16  # every REF_STRIDE-th key gives each pixel's reference logit
+
+
+def _normalisers_exact(
+    q_aug: torch.Tensor, kT: torch.Tensor, gamma: float | None, chunk_keys: int
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Row-by-tile normalisers with a per-tile maximum (the fallback of :func:`normalisers`)."""
+    p = q_aug.shape[0]
+    m_pad = kT.shape[1]
+    n_tiles = -(-m_pad // chunk_keys)
+    lse_parts = q_aug.new_empty(p, n_tiles)
+    block_log = q_aug.new_empty(p, m_pad // BLOCK) if gamma is not None else None
+    for j in range(n_tiles):
+        s = q_aug @ kT[:, j * chunk_keys : (j + 1) * chunk_keys]
+        mx = s.amax(dim=1, keepdim=True)
+        s.sub_(mx).clamp_(min=EXP_FLOOR)
+        if block_log is not None:
+            eg = (s * gamma).exp_()
+            b0 = j * chunk_keys // BLOCK
+            bs = eg.view(p, -1, BLOCK).sum(dim=2)
+            block_log[:, b0 : b0 + bs.shape[1]] = bs.log_() + gamma * mx
+        lse_parts[:, j] = s.exp_().sum(dim=1).log_() + mx[:, 0]
+    return torch.logsumexp(lse_parts, dim=1), block_log
+
+
 def normalisers(
     queries: torch.Tensor,
     keys_aug: torch.Tensor,
@@ -39,6 +69,14 @@ def normalisers(
     chunk_keys: int = 4096,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Per-pixel softmax normalisers, and optionally sharpened block log-masses.
+
+    One pass over tiles of ``chunk_pixels`` pixels x ``chunk_keys`` keys. Each pixel's logits
+    are taken relative to a reference logit ``r_u`` (its maximum over every
+    ``REF_STRIDE``-th key, computed first at 1/16 of the cost), so that a tile needs one
+    ``addmm`` and one ``exp`` per output and no running maximum: ``sum_c exp(x_c - r_u)``
+    cannot underflow (the reference key contributes 1) and overflows only when the true
+    maximum exceeds ``r_u`` by more than about 50 nats; those rows (never seen on smooth
+    keys) are recomputed with a maximum per tile.
 
     Args:
         queries: (P, E) float queries.
@@ -56,27 +94,42 @@ def normalisers(
     chunk_keys = max(BLOCK, chunk_keys // BLOCK * BLOCK)
     q_aug = torch.cat([queries, queries.new_ones(p, 1)], dim=1)
     kT = keys_aug.T.contiguous()
-    n_tiles = -(-m_pad // chunk_keys)
-    lse_parts = queries.new_empty(p, n_tiles)
-    block_log = queries.new_empty(p, m_pad // BLOCK) if gamma is not None else None
+    k_ref = kT[:, ::REF_STRIDE].contiguous()
+    total = queries.new_zeros(p)
+    ref = queries.new_empty(p)
+    block = queries.new_empty(p, m_pad // BLOCK) if gamma is not None else None
+    cp, ck = min(chunk_pixels, max(p, 1)), min(chunk_keys, m_pad)
+    buf = queries.new_empty(cp, ck)
+    buf_g = queries.new_empty(cp, ck) if gamma is not None else None
     for i in range(0, p, chunk_pixels):
         qq = q_aug[i : i + chunk_pixels]
-        for j in range(n_tiles):
-            s = qq @ kT[:, j * chunk_keys : (j + 1) * chunk_keys]  # (p', k') logits
-            mx = s.amax(dim=1, keepdim=True)
-            s.sub_(mx).exp_()
-            lse_parts[i : i + chunk_pixels, j] = s.sum(dim=1).log_() + mx[:, 0]
-            if block_log is not None:
-                if gamma == 1.0:
-                    eg = s
-                elif gamma == 1.5:
-                    eg = s.sqrt().mul_(s)
-                else:
-                    eg = s.pow_(gamma)
-                b0 = j * chunk_keys // BLOCK
-                bs = eg.view(eg.shape[0], -1, BLOCK).sum(dim=2)
-                block_log[i : i + chunk_pixels, b0 : b0 + bs.shape[1]] = bs.log_() + gamma * mx
-    return torch.logsumexp(lse_parts, dim=1), block_log
+        n = qq.shape[0]
+        r = (qq @ k_ref).amax(dim=1)
+        ref[i : i + n] = r
+        neg_r = -r[:, None]
+        for j in range(0, m_pad, chunk_keys):
+            kk = kT[:, j : j + chunk_keys]
+            s = torch.addmm(neg_r, qq, kk, out=buf[:n, : kk.shape[1]])  # x - r
+            s.clamp_(min=EXP_FLOOR)
+            if block is not None:
+                eg = torch.mul(s, gamma, out=buf_g[:n, : kk.shape[1]]).exp_()
+                block[i : i + n, j // BLOCK : (j + kk.shape[1]) // BLOCK] = eg.view(
+                    n, -1, BLOCK
+                ).sum(dim=2)
+            total[i : i + n] += s.exp_().sum(dim=1)
+    lse = total.log_().add_(ref)
+    block_log = None
+    bad = ~torch.isfinite(lse)
+    if block is not None:
+        block_log = block.log_().add_(gamma * ref[:, None])
+        bad |= torch.isposinf(block_log).any(dim=1) | torch.isnan(block_log).any(dim=1)
+    if bool(bad.any()):  # a reference far below the maximum: exact per-tile maxima
+        rows = bad.nonzero()[:, 0]
+        lse_b, bl_b = _normalisers_exact(q_aug[rows], kT, gamma, chunk_keys)
+        lse[rows] = lse_b
+        if block_log is not None:
+            block_log[rows] = bl_b
+    return lse, block_log
 
 
 def block_cdf(block_log: torch.Tensor) -> torch.Tensor:
@@ -150,7 +203,7 @@ def sample_in_blocks(
     for i in range(0, n, chunk):
         q = torch.cat([queries[i : i + chunk], queries.new_ones(min(chunk, n - i), 1)], dim=1)
         s = torch.bmm(kb[blocks[i : i + chunk]], q[:, :, None])[:, :, 0] * gamma  # (n', BLOCK)
-        w = torch.softmax(s, dim=1)
+        w = s.sub_(s.amax(dim=1, keepdim=True)).clamp_(min=-87.0).exp_()  # no exp slow path
         cdf = torch.cumsum(w, dim=1)
         k = (cdf < u[i : i + chunk, None] * cdf[:, -1:]).sum(dim=1).clamp_max(BLOCK - 1)
         out[i : i + chunk] = blocks[i : i + chunk] * BLOCK + k

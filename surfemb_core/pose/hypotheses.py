@@ -55,7 +55,8 @@ class CorrespondenceSampler:
         keys_aug: torch.Tensor,
         gamma: float,
     ):
-        lse_g = torch.logsumexp(block_log, dim=1)
+        # float64: float32 exp takes a slow path below -88 (blocks far below the best one)
+        lse_g = torch.logsumexp(block_log.to(torch.float64), dim=1)
         logw = gamma * log_prob_mask + lse_g - gamma * lse
         self.pixel_w = torch.softmax(logw.to(torch.float64), dim=0)
         self.flat_cdf = block_cdf(block_log)

@@ -81,34 +81,37 @@ class RefineProblem:
     def _forward(self, theta: np.ndarray):
         """Per-point log-likelihood f (n,), rotated offsets a (n, 3), df/dX (n, 3)."""
         om = theta[:3] / self.scale
-        Rm = rodrigues(om)
         dev = self.y.device
-        R = torch.from_numpy(Rm).to(dev)
+        R = torch.from_numpy(rodrigues(om)).to(dev)
         a = self.y @ R.T  # (n, 3) rotated offsets
-        X = a + self.centroid + torch.from_numpy(theta[3:]).to(dev)
+        X = a + (self.centroid + torch.from_numpy(theta[3:]).to(dev))
         K = self.K
         Z = X[:, 2].clamp_min(1e-6)
-        px = (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / Z + K[0, 2]
-        py = K[1, 1] * X[:, 1] / Z + K[1, 2]
+        iz = Z.reciprocal()
+        ex = (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) * iz  # px - cx
+        ey = (K[1, 1] * iz) * X[:, 1]  # py - cy
+        px = ex + K[0, 2]
+        py = ey + K[1, 2]
         pxc = px.clamp(0, self.w - 1 - 1e-6)
         pyc = py.clamp(0, self.h - 1 - 1e-6)
-        inside_x = (px == pxc).to(px.dtype)
-        inside_y = (py == pyc).to(py.dtype)
         x0 = pxc.floor()
         y0 = pyc.floor()
         ax = pxc - x0
         ay = pyc - y0
         i00 = (y0 * self.w + x0).long()
-        v = torch.bmm(self.image[i00], self.keys[:, :, None])[:, :, 0].double()  # (n, 4)
+        blk = torch.index_select(self.image, 0, i00)  # (n, 4, E + 1)
+        v = torch.bmm(blk, self.keys[:, :, None])[:, :, 0].double()  # (n, 4)
         v00, v10, v01, v11 = v.unbind(dim=1)
-        f = (1 - ax) * (1 - ay) * v00 + ax * (1 - ay) * v10 + (1 - ax) * ay * v01 + ax * ay * v11
-        dfx = ((1 - ay) * (v10 - v00) + ay * (v11 - v01)) * inside_x
-        dfy = ((1 - ax) * (v01 - v00) + ax * (v11 - v10)) * inside_y
+        dx, dy = v10 - v00, v01 - v00
+        dxy = v11 - v10 - dy
+        f = v00 + ax * dx + ay * (dy + ax * dxy)
+        dfx = (dx + ay * dxy) * (px == pxc)
+        dfy = (dy + ax * dxy) * (py == pyc)
         gX = torch.stack(
             [
-                dfx * K[0, 0] / Z,
-                (dfx * K[0, 1] + dfy * K[1, 1]) / Z,
-                -(dfx * (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) + dfy * K[1, 1] * X[:, 1]) / Z**2,
+                dfx * (K[0, 0] * iz),
+                (dfx * K[0, 1] + dfy * K[1, 1]) * iz,
+                -(dfx * ex + dfy * ey) * iz,
             ],
             dim=1,
         )
@@ -125,8 +128,9 @@ class RefineProblem:
             f = torch.logaddexp(lin, torch.full_like(lin, lout))
             gX = gX * wgt[:, None]
         g_t = gX.sum(dim=0).cpu().numpy()
-        g_w = torch.linalg.cross(a, gX).sum(dim=0).cpu().numpy()
-        g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale
+        Mx = (a.T @ gX).cpu().numpy()  # sum_i a_i gX_i^T: its antisymmetric part is the
+        g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
+        g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale  # sum of a_i x gX_i
         value = -float(f.sum()) / n
         grad = -np.concatenate([g_w, g_t]) / n
         return value, grad
@@ -372,6 +376,10 @@ def refine_pose(
     z = cam[:, 2].clamp_min(1e-6)
     px = (K[0, 0] * cam[:, 0] + K[0, 1] * cam[:, 1]) / z + K[0, 2]
     py = K[1, 1] * cam[:, 1] / z + K[1, 2]
+    # points in raster order of their initial pixels: the per-evaluation gathers from the
+    # refinement image then walk it nearly sequentially (measured ~2x faster than sample order)
+    order = torch.argsort(py.round() * w + px.round(), stable=True)
+    vis, p, cam, px, py = vis[order], p[order], cam[order], px[order], py[order]
     if image is None:
         box = projection_box(px, py, h, w)
         image = refinement_image(

@@ -87,7 +87,8 @@ def zbuffer_indices(
 
     Depth is quantised to 15 bits over the points' bounding sphere of each pose (steps of
     ``diameter / 32766``); the point index takes the low 16 bits. Ties within a step go to the
-    lower index.
+    lower index. One (B, 4, n) product gives the shifted pixel coordinates and the quantised
+    depth, so a point costs about a dozen elementwise operations.
 
     Returns:
         idx: (B, h * w) long index of the nearest point, -1 where no point landed.
@@ -99,13 +100,31 @@ def zbuffer_indices(
     dt = points.dtype
     dev = points.device
     R, t = R.to(dt), t.to(dt)
-    flat, z = _project_to_bordered_buffer(R, t, points, K, h, w)
     w2, hw2 = w + 2, (h + 2) * (w + 2)
     centre = points.mean(dim=0)
     radius = float((points - centre).norm(dim=1).max()) + 1e-6
-    lo = (R[:, 2] @ centre + t[:, 2] - radius)[:, None]  # nearest possible depth per pose
-    zq = (z - lo).mul_(32766.0 / (2 * radius)).clamp_(0, 32766)
-    zq = torch.where((z > 0) & torch.isfinite(zq), zq, 32767.0)  # behind/invalid: never wins
+    lo = R[:, 2] @ centre + t[:, 2] - radius  # (B,) nearest possible depth per pose
+    q = 32766.0 / (2 * radius)
+    Rt = torch.cat([R, t[:, :, None]], dim=2)  # (B, 3, 4)
+    P = K.to(dt) @ Rt
+    # rows: u + 1.5 z, v + 1.5 z (bordered buffer, floor of the nearest centre), z, and the
+    # quantised depth (z - lo) * q
+    P = torch.cat([P[:, :2] + 1.5 * P[:, 2:3], P[:, 2:3], q * Rt[:, 2:3]], dim=1)
+    P[:, 3, 3] -= q * lo
+    ph = torch.cat([points, points.new_ones(n, 1)], dim=1)
+    uvzq = torch.matmul(P, ph.T)  # (B, 4, n)
+    z = uvzq[:, 2]
+    x = torch.div(uvzq[:, 0], z).clamp_(0, w + 1).trunc_()  # trunc == floor on [0, w + 1]
+    y = torch.div(uvzq[:, 1], z).clamp_(0, h + 1).trunc_()
+    flat = torch.addcmul(x, y, torch.tensor(float(w2), dtype=dt, device=dev))
+    flat = flat.nan_to_num_(0.0, 0.0, 0.0).long()  # 0/0 (z = 0) -> the border
+    zq = uvzq[:, 3].clamp_(0, 32766)
+    behind = lo <= 0  # poses whose bounding sphere reaches the camera plane (rare)
+    ok = torch.isfinite(lo)
+    if bool(behind.any()) or not bool(ok.all()):
+        bad = (z <= 0) | ~torch.isfinite(z) | ~ok[:, None]
+        zq = torch.where(bad, 32767.0, zq)
+        flat = torch.where(bad, 0, flat)
     key = (zq.int() << 16).add_(torch.arange(n, dtype=torch.int32, device=dev))
     buf = torch.full((b, hw2), torch.iinfo(torch.int32).max, dtype=torch.int32, device=dev)
     buf.scatter_reduce_(1, flat, key, reduce="amin", include_self=True)
@@ -166,8 +185,9 @@ def corr_scores(idx: torch.Tensor, keys_score: torch.Tensor, nbr: torch.Tensor) 
     """
     covered = idx >= 0
     cols = covered.any(dim=0).nonzero()[:, 0]  # pixels covered by any hypothesis
-    kg = keys_score[idx[:, cols].clamp_min(0).T]  # (U, B, E+1)
-    vals = torch.bmm(kg, nbr[cols])  # (U, B, k2) log p of the neighbours
+    sel = idx[:, cols].clamp_min(0).T.contiguous()  # (U, B)
+    kg = keys_score.index_select(0, sel.view(-1)).view(*sel.shape, -1)  # (U, B, E+1)
+    vals = torch.bmm(kg, nbr.index_select(0, cols))  # (U, B, k2) log p of the neighbours
     best = vals.amax(dim=2).clamp_max_(0.0).T  # (B, U) max-pooled log p(c_u | u)
     cov = covered[:, cols]
     cnt = cov.sum(dim=1)

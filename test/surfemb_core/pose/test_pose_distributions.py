@@ -1,0 +1,58 @@
+"""Tiled normalisers against ``torch.logsumexp`` at every sharpness, and their exact fallback."""
+
+import math
+
+import pytest
+import torch
+
+from surfemb_core.pose.distributions import BLOCK, REF_STRIDE, augment_keys, normalisers
+
+
+def _problem(scale: float, p: int = 70, m: int = 3000, e: int = 12, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(p, e, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=1, keepdim=True) * scale
+    k = torch.randn(m, e, generator=g, dtype=torch.float64)
+    k = k / k.norm(dim=1, keepdim=True)
+    return q, k
+
+
+def _reference(q: torch.Tensor, k: torch.Tensor, gamma: float):
+    """Plain float64 logsumexp over all keys and over each block of BLOCK keys."""
+    logits = q @ k.T  # (P, M)
+    m_pad = -(-k.shape[0] // BLOCK) * BLOCK
+    padded = torch.full((q.shape[0], m_pad), -math.inf, dtype=q.dtype)
+    padded[:, : k.shape[0]] = logits * gamma
+    return torch.logsumexp(logits, dim=1), torch.logsumexp(padded.view(q.shape[0], -1, BLOCK), 2)
+
+
+@pytest.mark.parametrize("scale", [1.0, 20.0, 80.0, 300.0])
+def test_normalisers_match_logsumexp(scale):
+    """lse to float32 precision at any query scale (sharp distributions put most logits far
+    below the maximum, where exp is clamped); blocks within 40 nats of the best one exact."""
+    q, k = _problem(scale)
+    lse_ref, bl_ref = _reference(q, k, 1.5)
+    lse, bl = normalisers(q.float(), augment_keys(k.float()), 1.5, chunk_pixels=16,
+                          chunk_keys=1024)  # fmt: skip
+    assert torch.allclose(lse.double(), lse_ref, rtol=0, atol=2e-6 * max(1.0, scale))
+    near = bl_ref >= bl_ref.amax(dim=1, keepdim=True) - 40
+    assert torch.allclose(bl.double()[near], bl_ref[near], rtol=0, atol=4e-6 * max(1.0, scale))
+    assert bool((bl.double()[~near] <= bl_ref.amax(dim=1, keepdim=True).expand_as(bl)[~near]
+                 - 30).all())  # fmt: skip
+    lse_only, none = normalisers(q.float(), augment_keys(k.float()), None, 16, 1024)
+    assert none is None and torch.allclose(lse_only, lse, rtol=0, atol=2e-6 * max(1.0, scale))
+
+
+def test_normalisers_fall_back_when_the_reference_misses_the_maximum():
+    """A key off the reference grid that dominates by more than the float range: the rows it
+    overflows are recomputed exactly, the others keep the one-pass values."""
+    q, k = _problem(5.0, p=40, m=2000)
+    hot = 7  # not a multiple of REF_STRIDE: the reference logit never sees it
+    assert hot % REF_STRIDE != 0
+    k[hot] = q[3] / q[3].norm() * 30.0  # logit 150 for pixel 3, ~ +-150 for the others
+    lse_ref, bl_ref = _reference(q, k, 1.5)
+    lse, bl = normalisers(q.float(), augment_keys(k.float()), 1.5, 16, 512)
+    assert torch.isfinite(lse).all() and torch.isfinite(bl[3]).all()
+    assert abs(float(lse[3]) - float(lse_ref[3])) < 1e-4
+    near = bl_ref[3] >= bl_ref[3].max() - 40
+    assert torch.allclose(bl[3].double()[near], bl_ref[3][near], atol=1e-4)
