@@ -1,14 +1,28 @@
 """Benchmark of surfemb_node over DDS: latency, node overhead, and a soak run.
 
 Default run: frames with 1 and with 10 detections are published by a driver node to a running
-``surfemb_node`` (same process, one rclpy context, loopback DDS), one frame at a time (each
-waits for its ``~/detections``). Per frame:
+``surfemb_node`` (same process, one rclpy context, one executor thread as the console script
+uses, loopback DDS), one frame at a time (each waits for its ``~/detections``; the waiting
+thread sleeps on a condition, it does not poll). Per frame (``time.perf_counter``):
 
-* latency = ``~/detections`` received by the driver - frame published by the driver;
-* core = ``FramePipeline.process`` wall time inside the node (``FrameResult.timings``);
-* overhead = latency - core: DDS in and out, synchronisation, message conversion, outputs
-  (detections, poses, pose topics, /tf, /diagnostics; markers and the overlay are not built
-  since only ``~/detections`` has a subscriber, as with a typical downstream node).
+* latency = ``~/detections`` received by the driver's callback - start of the driver's
+  ``publish`` of the frame's four messages (image 256 x 192 rgb8, depth 16UC1, camera info,
+  detections);
+* core = ``FramePipeline.process``'s own wall time (``FrameResult.timings["total"]``);
+* overhead = latency - core, split exactly (per frame the three parts add up to it):
+  ``dds_in`` (driver publish start -> the node's subscription callback that completes the
+  frame hands it over: the driver's serialisation (``driver_publish``), DDS transport, the
+  executor taking and deserialising the four messages, the synchroniser),
+  ``node_internal`` (hand-over -> ``publish`` of ``~/detections`` returned, minus core: the
+  wake-up of the inference thread, message -> numpy conversion, the pipeline call's own
+  bookkeeping, building and serialising ``~/detections``), ``dds_out`` (that ``publish``
+  returned -> the driver's callback got the message: transport, deserialisation, executor);
+* ``node_internal_all_outputs``: hand-over -> every output published, minus core (the
+  outputs after ``~/detections`` do not delay it, but they cost the node CPU).
+
+``--outputs detections`` (a downstream node takes ``~/detections`` only: the node builds the
+other outputs only while they have subscribers), ``all`` (poses, pose topics, markers, /tf and
+/diagnostics subscribed too; not the overlay image), ``both`` (default, one after the other).
 
 The pipeline is the oracle test seam (``surfemb_ros.testing.OracleFactory``: no trained network,
 so the core's time is the estimator's), small crops and a cheap estimator setting.
@@ -20,7 +34,7 @@ node process's RSS growth after a warm-up and the drift of the latency (median o
 
 The last line of output is JSON. Usage::
 
-    python -m benchmarks.node [--repeats 10] [--out FILE]
+    python -m benchmarks.node [--repeats 10] [--outputs both] [--out FILE]
     nice -n 19 python -m benchmarks.node --soak [--frames 10000] [--rate 30]
 """
 
@@ -98,16 +112,24 @@ def _frames(objects, n_dets: int):
     return replace(fr, detections=tuple(out))
 
 
-def _graph(params):
+def _graph(params, outputs: str = "detections"):
     from surfemb_ros.testing import NodeGraph, OracleFactory
 
-    # one executor thread, as the console script spins (inference has its own thread)
-    # a downstream node takes ~/detections (markers and the overlay are built only for viewers)
+    # one executor thread, as the console script spins (inference has its own thread).
+    # outputs="detections": a downstream node takes ~/detections only (the node builds the
+    # outputs nobody subscribes to only for viewers); "all": every output is subscribed
+    # (poses, pose topics, markers, /tf, /diagnostics; the overlay image is not).
+    pose_topics = ("mug", "power_drill", "can") if outputs == "all" else ()
     g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor_threads=1,
-                  record=("detections",))
+                  record=("detections",) if outputs == "detections" else None,
+                  pose_topics=pose_topics)
     assert g.change_state(label="configure").success, "configure failed"
     assert g.change_state(label="activate").success, "activate failed"
     assert g.wait_connected(), "driver and node did not connect"
+    if outputs == "all":  # every output matched before the first frame
+        pubs = list(g.node._pubs.values()) + list(g.node._pose_pubs.values())
+        assert g.wait_for(lambda: all(p.get_subscription_count() > 0 for k, p in
+                                      zip(g.node._pubs, pubs) if k != "overlay"), 20)
     return g
 
 
@@ -116,54 +138,77 @@ def _stamp(msgs, sec: int, nanosec: int = 0) -> None:
         m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
 
 
-def latency(repeats: int, counts=(1, 10)) -> dict:
+def _ms(x) -> float:
+    return round(1e3 * float(x), 2)
+
+
+def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
+    """Per detection count: latency, core, overhead and where the overhead goes (see
+    ``main``'s docstring of the JSON keys)."""
     from surfemb_ros.testing import frame_messages
 
-    g = _graph(BENCH_PARAMS)
+    g = _graph(BENCH_PARAMS, outputs)
     out = {}
     try:
         objects = g.node.pipeline.objects
         sec = 100
         for n in counts:
             msgs = frame_messages(_frames(objects, n), sec)
-            lat, core, stages = [], [], []
+            rows = []
             for r in range(repeats + 1):  # the first is a warm-up
                 sec += 1
                 _stamp(msgs, sec)
                 k = g.count("detections")
                 t_pub = g.publish(msgs)
-                assert g.wait_for(lambda k=k: g.count("detections") > k, 300, poll=0.0005)
-                t_recv = g.received["detections"][-1][0]
+                t_pub_end = t_pub + g.last_publish_s
+                assert g.wait_count("detections", k + 1, 300), "no ~/detections"
+                t_recv = g.received["detections"][k][0]
                 assert g.wait_for(lambda s=sec: g.node.latencies and
-                                  g.node.latencies[-1][0] == s * 10**9, 10, poll=0.0005)
-                _, node_lat, c, st = g.node.latencies[-1]
-                if r > 0:
-                    lat.append(t_recv - t_pub)
-                    core.append(c)
-                    stages.append(dict(st, node_total=node_lat))
-            lat_ms, core_ms = 1e3 * np.array(lat), 1e3 * np.array(core)
-            ovh = lat_ms - core_ms
+                                  g.node.latencies[-1].stamp_ns == s * 10**9, 10)
+                ft = g.node.latencies[-1]
+                if r == 0:
+                    continue
+                lat = t_recv - t_pub
+                rows.append({
+                    "latency": lat, "core": ft.core_s, "overhead": lat - ft.core_s,
+                    "driver_publish": t_pub_end - t_pub,
+                    "dds_in": ft.t_in - t_pub,
+                    "node_to_detections": ft.t_detections - ft.t_in - ft.core_s,
+                    "node_all_outputs": ft.latency_s - ft.core_s,
+                    "dds_out": t_recv - ft.t_detections,
+                    **{f"stage_{k}": v for k, v in ft.stages.items()},
+                })
+            med = {k: _ms(np.median([r_[k] for r_ in rows])) for k in rows[0]}
+            p90 = {k: _ms(np.percentile([r_[k] for r_ in rows], 90)) for k in
+                   ("latency", "overhead", "node_to_detections", "dds_in", "dds_out")}
             out[str(n)] = {
-                "latency_ms_median": round(float(np.median(lat_ms)), 2),
-                "latency_ms_p90": round(float(np.percentile(lat_ms, 90)), 2),
-                "core_ms_median": round(float(np.median(core_ms)), 2),
-                "overhead_ms_median": round(float(np.median(ovh)), 2),
-                "overhead_ms_p90": round(float(np.percentile(ovh, 90)), 2),
-                "overhead_ms_min": round(float(np.min(ovh)), 2),
-                "node_internal_overhead_ms_median": round(float(np.median(
-                    [1e3 * (s["node_total"] - c) for s, c in zip(stages, core)])), 2),
-                "node_stage_ms_median": {k: round(1e3 * float(np.median([s[k] for s in stages])),
-                                                  2) for k in stages[0]},
+                "latency_ms_median": med["latency"],
+                "latency_ms_p90": p90["latency"],
+                "core_ms_median": med["core"],
+                "overhead_ms_median": med["overhead"],
+                "overhead_ms_p90": p90["overhead"],
+                "overhead_ms_min": _ms(min(r_["overhead"] for r_ in rows)),
+                "node_internal_overhead_ms_median": med["node_to_detections"],
+                "node_internal_all_outputs_ms_median": med["node_all_outputs"],
+                "dds_in_ms_median": med["dds_in"],
+                "driver_publish_ms_median": med["driver_publish"],
+                "dds_out_ms_median": med["dds_out"],
+                "p90_ms": p90,
+                "node_stage_ms_median": {k[6:]: v for k, v in med.items()
+                                         if k.startswith("stage_")},
                 "poses_per_frame": len(g.messages("detections")[-1].detections),
                 "repeats": repeats,
             }
-            print(f"{n:2d} detection(s): latency {out[str(n)]['latency_ms_median']:.1f} ms "
-                  f"(p90 {out[str(n)]['latency_ms_p90']:.1f}), core "
-                  f"{out[str(n)]['core_ms_median']:.1f} ms, overhead "
-                  f"{out[str(n)]['overhead_ms_median']:.2f} ms (p90 "
-                  f"{out[str(n)]['overhead_ms_p90']:.2f}); inside the node "
-                  f"{out[str(n)]['node_internal_overhead_ms_median']:.2f} ms "
-                  f"{out[str(n)]['node_stage_ms_median']}", flush=True)
+            o = out[str(n)]
+            print(f"{n:2d} detection(s), subscribed: {outputs}: latency "
+                  f"{o['latency_ms_median']:.1f} ms, core {o['core_ms_median']:.1f} ms, "
+                  f"overhead {o['overhead_ms_median']:.2f} ms (p90 {o['overhead_ms_p90']:.2f}) ="
+                  f" in {o['dds_in_ms_median']:.2f} (driver publish "
+                  f"{o['driver_publish_ms_median']:.2f}) + node "
+                  f"{o['node_internal_overhead_ms_median']:.2f} + out "
+                  f"{o['dds_out_ms_median']:.2f}; node with every output "
+                  f"{o['node_internal_all_outputs_ms_median']:.2f}; stages "
+                  f"{o['node_stage_ms_median']}", flush=True)
     finally:
         g.close()
     return out
@@ -197,7 +242,7 @@ def soak(frames: int, rate: float, warmup: int) -> dict:
         g.wait_for(g.node.idle, 60)
         wall = time.perf_counter() - t0
         rss1 = _rss_mb()
-        lat = [x[1] for x in g.node.latencies]
+        lat = [x.latency_s for x in g.node.latencies]
         n10 = max(1, len(lat) // 10)
         first, last = np.median(lat[:n10]) * 1e3, np.median(lat[-n10:]) * 1e3
         c = g.node.counters
@@ -226,6 +271,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=10, help="frames per detection count")
     ap.add_argument("--dets", default="1,10", help="detection counts, comma-separated")
+    ap.add_argument("--outputs", choices=("detections", "all", "both"), default="both",
+                    help="outputs the driver subscribes to: ~/detections only, all, or both "
+                         "runs one after the other")
     ap.add_argument("--soak", action="store_true", help="the soak run instead")
     ap.add_argument("--frames", type=int, default=10_000, help="soak: frames to publish")
     ap.add_argument("--rate", type=float, default=30.0, help="soak: publishing rate, Hz")
@@ -241,7 +289,11 @@ def main(argv=None) -> int:
         res = {"mode": "soak", **soak(args.frames, args.rate, min(args.warmup, args.frames - 1))}
     else:
         counts = tuple(int(x) for x in args.dets.split(","))
-        res = {"mode": "latency", "detections": latency(args.repeats, counts)}
+        res = {"mode": "latency"}
+        if args.outputs in ("detections", "both"):
+            res["detections"] = latency(args.repeats, counts, "detections")
+        if args.outputs in ("all", "both"):
+            res["all_outputs"] = latency(args.repeats, counts, "all")
     res.update({"device": "cpu", "torch_threads": 1, "wall_s_total": round(
         time.perf_counter() - t, 1), "loadavg_start": load0, "loadavg_end": _loadavg(),
         "cpu_count": os.cpu_count()})

@@ -27,15 +27,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from geometry_msgs.msg import (
-    Point,
     Pose,
     PoseArray,
     PoseStamped,
     PoseWithCovariance,
-    Quaternion,
     Transform,
     TransformStamped,
-    Vector3,
 )
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
@@ -68,6 +65,7 @@ __all__ = [
     "frame_result_to_detection3d_array",
     "frame_result_to_pose_array",
     "ground_truth_to_detection3d_array",
+    "header_msg",
     "image_to_numpy",
     "msg_to_pose",
     "numpy_to_image",
@@ -217,6 +215,17 @@ def numpy_to_image(array: np.ndarray, encoding: str, header: Header | None = Non
     return msg
 
 
+def header_msg(header) -> Header:
+    """A ``std_msgs/Header`` of a header-like object (``stamp.sec``, ``stamp.nanosec``,
+    ``frame_id``, e.g. a :mod:`surfemb_ros.cdr` view); a ``Header`` is returned as is."""
+    if isinstance(header, Header):
+        return header
+    h = Header()
+    h.stamp.sec, h.stamp.nanosec = header.stamp.sec, header.stamp.nanosec
+    h.frame_id = header.frame_id
+    return h
+
+
 # --------------------------------------------------------------------------- camera
 def camera_info_to_K(msg: CameraInfo, rectified: bool = False) -> np.ndarray:
     """(3, 3) float64 intrinsics of a ``CameraInfo``.
@@ -326,29 +335,32 @@ def detections2d_to_msg(
 
 
 # --------------------------------------------------------------------------- poses
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+def _quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
     """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method).
 
-    Written out instead of ``scipy.spatial.transform.Rotation`` (about 100 x faster per call,
-    which matters at the per-instance rate of the node's outputs).
+    Written out in plain Python floats instead of ``scipy.spatial.transform.Rotation`` or numpy
+    calls: at the per-instance rate of the node's outputs the call overhead is what counts, and
+    numpy's BLAS-backed ``dot`` / ``norm`` release the GIL, which costs a thread switch whenever
+    the executor thread is waiting for it.
     """
-    m = np.asarray(R, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=np.float64).tolist()
+    tr = m00 + m11 + m22
     if tr > 0:
         s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
-        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
-        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        x, y, z, w = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, s / 4
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-300))
+        x, y, z, w = s / 4, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 1e-300))
+        x, y, z, w = (m01 + m10) / s, s / 4, (m12 + m21) / s, (m02 - m20) / s
     else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 1e-300))
+        x, y, z, w = (m02 + m20) / s, (m12 + m21) / s, s / 4, (m10 - m01) / s
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0:
+        n = -n
+    return x / n, y / n, z / n, w / n
 
 
 def _quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -364,16 +376,25 @@ def _quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
     ])
 
 
+def _fill_pose(msg, pose: CorePose):
+    """Write a core ``Pose`` (mm) into a ``geometry_msgs/Pose`` or ``Transform`` (metres)."""
+    x, y, z, w = _quat_xyzw(pose.R_cam_obj)
+    tx, ty, tz = np.asarray(pose.t_cam_obj, dtype=np.float64).tolist()
+    if isinstance(msg, Transform):
+        p, o = msg.translation, msg.rotation
+    else:
+        p, o = msg.position, msg.orientation
+    p.x, p.y, p.z = tx / MM_PER_M, ty / MM_PER_M, tz / MM_PER_M
+    o.x, o.y, o.z, o.w = x, y, z, w
+    return msg
+
+
 def pose_to_msg(pose: CorePose) -> Pose:
     """A core ``Pose`` (object -> camera, mm) as a ``geometry_msgs/Pose`` in metres.
 
     The quaternion has ``w >= 0``.
     """
-    q = _quat_xyzw(pose.R_cam_obj)
-    t = np.asarray(pose.t_cam_obj, dtype=np.float64) / MM_PER_M
-    return Pose(position=Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
-                orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                       w=float(q[3])))
+    return _fill_pose(Pose(), pose)
 
 
 def msg_to_pose(msg: Pose) -> CorePose:
@@ -385,21 +406,28 @@ def msg_to_pose(msg: Pose) -> CorePose:
 
 def pose_to_transform(pose: CorePose) -> Transform:
     """A core ``Pose`` (mm) as a ``geometry_msgs/Transform`` (m): parent camera, child object."""
-    m = pose_to_msg(pose)
-    return Transform(translation=Vector3(x=m.position.x, y=m.position.y, z=m.position.z),
-                     rotation=m.orientation)
+    return _fill_pose(Transform(), pose)
+
+
+_COV_SCALE = np.array([1 / MM_PER_M] * 3 + [1.0] * 3)
+_COV_ROW, _COV_COL = _COV_SCALE[:, None], _COV_SCALE[None, :]
+
+
+def _covariance_array(cov: np.ndarray | None) -> np.ndarray:
+    """(36,) float64 of :func:`covariance_to_msg` (a numpy array, which a ``float64[36]``
+    message field takes without a per-element conversion)."""
+    if cov is None:
+        return np.zeros(36)
+    c = np.array(cov, dtype=np.float64).reshape(6, 6)
+    c = c * _COV_ROW * _COV_COL
+    c = np.where(np.isfinite(c), c, 0.0)
+    return c.reshape(-1)
 
 
 def covariance_to_msg(cov: np.ndarray | None) -> list[float]:
     """A (6, 6) covariance ``[x, y, z (mm), rx, ry, rz (rad)]`` as ROS's 36 row-major values in
     metres and radians (zeros when None)."""
-    if cov is None:
-        return [0.0] * 36
-    c = np.array(cov, dtype=np.float64).reshape(6, 6)
-    s = np.array([1 / MM_PER_M] * 3 + [1.0] * 3)
-    c = c * s[:, None] * s[None, :]
-    c = np.where(np.isfinite(c), c, 0.0)
-    return [float(v) for v in c.reshape(-1)]
+    return _covariance_array(cov).tolist()
 
 
 def _alt_pose_score(alt) -> tuple[CorePose, float] | None:
@@ -415,6 +443,7 @@ def _alt_pose_score(alt) -> tuple[CorePose, float] | None:
 
 
 _EXTENTS: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+_BOX: dict[tuple[int, str], tuple[tuple[float, float, float], tuple[float, float, float]]] = {}
 
 
 def mesh_extents(obj) -> tuple[np.ndarray, np.ndarray]:
@@ -426,18 +455,47 @@ def mesh_extents(obj) -> tuple[np.ndarray, np.ndarray]:
     return _EXTENTS[key]
 
 
+def _box_of(obj) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """(centre (mm), size (m)) of a mesh's axis-aligned box, object frame, as floats (cached)."""
+    key = (int(obj.obj_id), str(getattr(obj, "mesh_hash", id(obj))))
+    if key not in _BOX:
+        lo, hi = mesh_extents(obj)
+        _BOX[key] = (tuple(((lo + hi) / 2.0).tolist()), tuple(((hi - lo) / MM_PER_M).tolist()))
+    return _BOX[key]
+
+
+def _fill_bbox3d(box: BoundingBox3D, obj, pose: CorePose) -> BoundingBox3D:
+    """Mesh-aligned bounding box at ``pose``: centre pose and size, metres (written into
+    ``box``; only the centre, the object's origin, without a mesh)."""
+    if obj is None:
+        _fill_pose(box.center, pose)
+        return box
+    (cx, cy, cz), (sx, sy, sz) = _box_of(obj)
+    (r0, r1, r2) = np.asarray(pose.R_cam_obj, dtype=np.float64).tolist()
+    tx, ty, tz = np.asarray(pose.t_cam_obj, dtype=np.float64).tolist()
+    x, y, z, w = _quat_xyzw(pose.R_cam_obj)
+    p, o = box.center.position, box.center.orientation
+    p.x = (r0[0] * cx + r0[1] * cy + r0[2] * cz + tx) / MM_PER_M
+    p.y = (r1[0] * cx + r1[1] * cy + r1[2] * cz + ty) / MM_PER_M
+    p.z = (r2[0] * cx + r2[1] * cy + r2[2] * cz + tz) / MM_PER_M
+    o.x, o.y, o.z, o.w = x, y, z, w
+    s = box.size
+    s.x, s.y, s.z = sx, sy, sz
+    return box
+
+
 def _bbox3d(obj, pose: CorePose) -> BoundingBox3D:
     """Mesh-aligned bounding box at ``pose``: centre pose and size, metres."""
-    box = BoundingBox3D()
-    if obj is None:
-        box.center = pose_to_msg(pose)
-        return box
-    lo, hi = mesh_extents(obj)
-    c_obj = (lo + hi) / 2.0
-    box.center = pose_to_msg(CorePose(pose.R_cam_obj, pose.R_cam_obj @ c_obj + pose.t_cam_obj))
-    size = (hi - lo) / MM_PER_M
-    box.size = Vector3(x=float(size[0]), y=float(size[1]), z=float(size[2]))
-    return box
+    return _fill_bbox3d(BoundingBox3D(), obj, pose)
+
+
+def _fill_hypothesis(h: ObjectHypothesisWithPose, class_id: str, score: float,
+                     pose: CorePose, cov: np.ndarray | None) -> ObjectHypothesisWithPose:
+    hyp = h.hypothesis
+    hyp.class_id, hyp.score = class_id, score
+    _fill_pose(h.pose.pose, pose)
+    h.pose.covariance = _covariance_array(cov)
+    return h
 
 
 def instance_to_detection3d(
@@ -456,22 +514,17 @@ def instance_to_detection3d(
     det = Detection3D()
     det.header = header
     det.id = inst.detection.det_id
-    best = ObjectHypothesisWithPose()
-    best.hypothesis.class_id = cid
-    best.hypothesis.score = float(inst.estimate.score)
-    best.pose = PoseWithCovariance(pose=pose_to_msg(inst.pose),
-                                   covariance=covariance_to_msg(inst.covariance))
-    det.results = [best]
+    results = [_fill_hypothesis(ObjectHypothesisWithPose(), cid, float(inst.estimate.score),
+                                inst.pose, inst.covariance)]
     for alt in inst.alternatives[1:]:
         ps = _alt_pose_score(alt)
         if ps is None:
             continue
-        h = ObjectHypothesisWithPose()
-        h.hypothesis.class_id = cid
-        h.hypothesis.score = ps[1] if math.isfinite(ps[1]) else -1e300
-        h.pose = PoseWithCovariance(pose=pose_to_msg(ps[0]), covariance=[0.0] * 36)
-        det.results.append(h)
-    det.bbox = _bbox3d((objects or {}).get(obj_id), inst.pose)
+        results.append(_fill_hypothesis(ObjectHypothesisWithPose(), cid,
+                                        ps[1] if math.isfinite(ps[1]) else -1e300, ps[0],
+                                        None))
+    det.results = results
+    _fill_bbox3d(det.bbox, (objects or {}).get(obj_id), inst.pose)
     return det
 
 
@@ -494,13 +547,18 @@ def frame_result_to_pose_array(result: FrameResult, header: Header) -> PoseArray
 
 def pose_stamped(pose: CorePose, header: Header) -> PoseStamped:
     """A ``PoseStamped`` (metres) with the given header."""
-    return PoseStamped(header=header, pose=pose_to_msg(pose))
+    msg = PoseStamped()
+    msg.header = header
+    _fill_pose(msg.pose, pose)
+    return msg
 
 
 def transform_stamped(pose: CorePose, header: Header, child_frame_id: str) -> TransformStamped:
     """The object frame ``child_frame_id`` in the camera frame ``header.frame_id`` (metres)."""
-    return TransformStamped(header=header, child_frame_id=child_frame_id,
-                            transform=pose_to_transform(pose))
+    msg = TransformStamped()
+    msg.header, msg.child_frame_id = header, child_frame_id
+    _fill_pose(msg.transform, pose)
+    return msg
 
 
 # --------------------------------------------------------------------------- ground truth, replay

@@ -7,8 +7,9 @@ Topics (inputs relative, so they can be remapped; outputs in the node's private 
   ``depth`` (``sensor_msgs/Image`` 16UC1 mm or 32FC1 m, registered to ``image``);
 * out: ``~/detections`` (``vision_msgs/Detection3DArray``), ``~/poses``
   (``geometry_msgs/PoseArray``), ``~/pose/<object name>`` (``geometry_msgs/PoseStamped``),
-  ``~/markers`` (``visualization_msgs/MarkerArray``), ``~/debug/overlay`` (``Image``; both built
-  only while subscribed), ``/tf`` (``tf2_msgs/TFMessage``), ``/diagnostics``.
+  ``~/markers`` (``visualization_msgs/MarkerArray``), ``~/debug/overlay`` (``Image``), ``/tf``
+  (``tf2_msgs/TFMessage``), ``/diagnostics`` (every ``diagnostics_period`` seconds, a timer).
+  Each output is built only while it has a subscriber (``get_subscription_count``).
 
 Every output carries the colour image's header (stamp, optical frame) and metres.
 
@@ -26,10 +27,12 @@ An illegal transition requested **by id** is refused (``success: false``) with a
 instead of raising ``RCLError`` inside the service (ros2/rclpy#1209), and :func:`spin_guarded`
 keeps the executor alive should anything else raise it.
 
-Threads: subscription callbacks only queue messages into the approximate-time synchroniser
-and hand a matched frame to the inference thread; at most one frame waits (the newest wins,
-replaced frames are counted as ``frames_dropped``). All crops of a frame go through the query
-model in one batch (``surfemb_core.pipeline``).
+Threads: the inputs are subscribed **raw** (serialised bytes, read into light views by
+:mod:`surfemb_ros.cdr`, falling back to rclpy's deserialisation); their callbacks only queue
+messages into the approximate-time synchroniser and hand a matched frame to the inference
+thread through a condition variable; at most one frame waits (the newest wins, replaced
+frames are counted as ``frames_dropped``). All crops of a frame go through the query model in
+one batch (``surfemb_core.pipeline``).
 
 Test seam: ``SurfEmbNode(pipeline_factory=f)`` builds the pipeline with ``f(PipelineParams)``
 instead of :func:`surfemb_core.pipeline.load_pipeline` (e.g. ``oracle_pipeline`` with known
@@ -44,6 +47,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
+from typing import NamedTuple
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
@@ -62,6 +66,7 @@ from vision_msgs.msg import Detection2DArray, Detection3DArray
 from surfemb_core.errors import ConfigError, SurfEmbError
 from surfemb_core.pipeline import FrameInput, FramePipeline, PipelineParams, load_pipeline
 from surfemb_core.pose.estimator import PoseEstimator
+from surfemb_ros import cdr
 from surfemb_ros import conversions as conv
 from surfemb_ros import params as P
 from surfemb_ros.diagnostics import node_diagnostics
@@ -72,7 +77,37 @@ try:  # built from interfaces/tf2_msgs by scripts/setup.sh, or from a ROS instal
 except ImportError:  # pragma: no cover - depends on the installation
     TFMessage = None
 
+#: input topic -> message type (the node subscribes to the serialised messages)
+INPUT_TYPES = {"image": Image, "camera_info": CameraInfo, "detections": Detection2DArray,
+               "depth": Image}
+
 _TOPIC_SAFE = re.compile(r"[^A-Za-z0-9_]")
+
+
+class FrameTiming(NamedTuple):
+    """Timing of one served frame (``SurfEmbNode.latencies``).
+
+    Attributes:
+        stamp_ns: the colour image's header stamp, ns.
+        latency_s: last input message handed to the inference thread (``t_in``) -> every
+            output published, seconds.
+        core_s: ``FramePipeline.process``'s own ``timings["total"]``, seconds.
+        stages: seconds per node stage: ``handoff`` (``t_in`` -> the inference thread takes
+            the frame), ``convert`` (messages -> ``FrameInput``), ``core`` (the call of
+            ``process`` as the node sees it), ``outputs`` (every output built and published),
+            ``detections_out`` (end of ``core`` -> ``~/detections`` handed to the middleware).
+        t_in: ``time.perf_counter()`` when the frame's last message was handed over (in the
+            subscription callback, after synchronisation).
+        t_detections: ``time.perf_counter()`` when ``publish`` of ``~/detections`` returned
+            (None when it was not published).
+    """
+
+    stamp_ns: int
+    latency_s: float
+    core_s: float
+    stages: dict
+    t_in: float
+    t_detections: float | None
 
 
 def topic_name(name: str) -> str:
@@ -92,14 +127,13 @@ class SurfEmbNode(LifecycleNode):
             ``parameter_overrides``, ...).
 
     Attributes:
-        counters: frames received / processed / dropped, messages per topic, warnings, errors.
+        counters: frames received / processed / dropped, messages received per input
+            (``received_<topic>``) and published per output (``published_<output>``),
+            warnings, errors.
         warning_counts: warning kind -> how often it happened (also logged, throttled).
         last_result: the last frame's ``FrameResult`` (None before the first).
         last_latency_s: the last frame's latency, last message in -> outputs published.
-        latencies: (stamp ns, latency s, core s, node stages) of the last 100,000 frames;
-            node stages: ``handoff`` (last input message -> inference thread), ``convert``
-            (messages -> FrameInput), ``core`` (``FramePipeline.process``), ``outputs``
-            (messages built and published), seconds.
+        latencies: :class:`FrameTiming` of the last 100,000 served frames.
     """
 
     def __init__(
@@ -124,7 +158,9 @@ class SurfEmbNode(LifecycleNode):
         self.last_overhead: dict[str, float] = {}
         self.latencies: deque = deque(maxlen=100_000)
         self._last_failures: dict[str, str] = {}
-        self._last_diag = -1e9
+        self._diag_timer = None
+        self._names: dict[int, str] = {}
+        self._frame_names: dict[int, str] = {}
         self._last_poses: dict[int, tuple[int, object]] = {}
         self._pending: tuple | None = None
         self._subs: list = []
@@ -200,6 +236,8 @@ class SurfEmbNode(LifecycleNode):
             self.sync.slop = float(values["sync_slop"])
         if "require_depth" in names:
             self.sync.require_depth = bool(values["require_depth"])
+        if "diagnostics_period" in names and self._pubs:
+            self._restart_diagnostics_timer(float(values["diagnostics_period"]))
         if self.pipeline is not None and names & {s.name for s in self.specs
                                                   if s.group != "node"}:
             self._pending = (pc, ec)  # applied by the inference thread between frames
@@ -234,6 +272,8 @@ class SurfEmbNode(LifecycleNode):
         self.get_logger().info(
             f"configured in {time.perf_counter() - t:.1f} s: serving {names} on "
             f"{params.device}; class ids {sorted(self.pipeline.class_map)}")
+        self._names = {oid: o.name for oid, o in self.pipeline.objects.items()}
+        self._frame_names = {oid: topic_name(n) for oid, n in self._names.items()}
         self._class_of: dict[int, str] = {}
         for cid, oid in self.pipeline.class_map.items():
             self._class_of.setdefault(oid, cid)
@@ -300,17 +340,12 @@ class SurfEmbNode(LifecycleNode):
         else:
             qos = replace_depth(qos_profile_sensor_data, self._p("qos_depth"))
         g = self._inputs_group
+        # raw: the serialised bytes, read by surfemb_ros.cdr (rclpy's field-by-field Python
+        # message objects cost more than everything else the node does per frame)
         self._subs = [
-            self.create_subscription(Image, "image", lambda m: self._on_msg("image", m), qos,
-                                     callback_group=g),
-            self.create_subscription(CameraInfo, "camera_info",
-                                     lambda m: self._on_msg("camera_info", m), qos,
-                                     callback_group=g),
-            self.create_subscription(Detection2DArray, "detections",
-                                     lambda m: self._on_msg("detections", m), qos,
-                                     callback_group=g),
-            self.create_subscription(Image, "depth", lambda m: self._on_msg("depth", m), qos,
-                                     callback_group=g),
+            self.create_subscription(typ, topic, self._input_callback(topic), qos,
+                                     callback_group=g, raw=True)
+            for topic, typ in INPUT_TYPES.items()
         ]
         out = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         from geometry_msgs.msg import PoseArray, PoseStamped
@@ -337,6 +372,7 @@ class SurfEmbNode(LifecycleNode):
 
             self._pubs["diagnostics"] = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                               out)
+        self._restart_diagnostics_timer(self._p("diagnostics_period"))
         self._pose_pubs = {}
         if self._p("publish_pose_topics"):
             for oid, obj in self.pipeline.objects.items():
@@ -344,6 +380,9 @@ class SurfEmbNode(LifecycleNode):
                     PoseStamped, f"~/pose/{topic_name(obj.name)}", out)
 
     def _destroy_io(self) -> None:
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
         for s in self._subs:
             self.destroy_subscription(s)
         for p in list(self._pubs.values()) + list(self._pose_pubs.values()):
@@ -351,8 +390,20 @@ class SurfEmbNode(LifecycleNode):
         self._subs, self._pubs, self._pose_pubs = [], {}, {}
 
     # ------------------------------------------------------------------ inputs
+    def _input_callback(self, topic: str) -> Callable:
+        def cb(msg) -> None:
+            self._on_msg(topic, msg)
+        return cb
+
     def _on_msg(self, topic: str, msg) -> None:
+        """One input message: serialised bytes (the node's raw subscriptions) or a message."""
         self.counters[f"received_{topic}"] += 1
+        try:
+            msg = cdr.read_input(topic, msg, INPUT_TYPES[topic])
+        except Exception as err:  # bytes that are no message of the topic's type
+            self._warn(f"decode_{topic}", f"{topic}: message not readable "
+                                          f"({type(err).__name__}: {str(err)[:200]})")
+            return
         try:
             frame = self.sync.add(topic, msg)
         except Exception as err:  # a header the synchroniser cannot read
@@ -486,13 +537,14 @@ class SurfEmbNode(LifecycleNode):
         if frame is None:
             self.counters["frames_skipped"] += 1
             return
-        header = f.image.header
+        header = conv.header_msg(f.image.header)
         st = header.stamp
         t_conv = time.perf_counter()
         res = pipe.process(frame, (self._p("seed"), st.sec, st.nanosec), self._priors(f.stamp_ns))
         t_core = time.perf_counter()
-        names = {oid: o.name for oid, o in pipe.objects.items()}
+        names = self._names
         failures = {}
+        best: dict[int, object] = {}  # obj_id -> its best-scoring instance
         for inst in res.instances:
             if inst.failure is not None:
                 d = inst.detection
@@ -500,75 +552,97 @@ class SurfEmbNode(LifecycleNode):
                 failures[label] = inst.failure
                 self._warn("no_pose", f"detections: detection '{d.det_id}' of "
                                       f"{names.get(d.obj_id, d.obj_id)}: {inst.failure}")
-        self._publish(res, header, frame, names)
+            elif inst.ok:
+                oid = inst.detection.obj_id
+                if oid not in best or inst.estimate.score > best[oid].estimate.score:
+                    best[oid] = inst
+        t_det = self._publish(res, header, frame, best)
         t_end = time.perf_counter()
         latency = t_end - t_in
         self.last_overhead = {"handoff": t_start - t_in, "convert": t_conv - t_start,
-                              "core": t_core - t_conv, "outputs": t_end - t_core}
+                              "core": t_core - t_conv, "outputs": t_end - t_core,
+                              "detections_out": (t_det if t_det is not None else t_end) - t_core}
         self.counters["frames_processed"] += 1
         self.last_result = res
         self.last_latency_s = latency
-        self.latencies.append((f.stamp_ns, latency, res.timings.get("total", 0.0),
-                               dict(self.last_overhead)))
+        self.latencies.append(FrameTiming(f.stamp_ns, latency, res.timings.get("total", 0.0),
+                                          dict(self.last_overhead), t_in, t_det))
         self._last_failures = failures
-        best: dict[int, object] = {}
-        for inst in res.instances:
-            if inst.ok and (inst.detection.obj_id not in best
-                            or inst.estimate.score > best[inst.detection.obj_id].estimate.score):
-                best[inst.detection.obj_id] = inst
         for oid, inst in best.items():
             self._last_poses[oid] = (f.stamp_ns, inst.pose)
-        self._publish_diagnostics()
+        if self._p("diagnostics_period") == 0.0:
+            self._publish_diagnostics()  # every frame; otherwise the timer publishes
 
     # ------------------------------------------------------------------ outputs
-    def _publish(self, res, header, frame: FrameInput, names: dict) -> None:
+    def _publish(self, res, header, frame: FrameInput, best: dict) -> float | None:
+        """Build and publish the outputs, each only while it has a subscriber (building rclpy
+        messages is the node's largest per-frame cost); ``~/detections`` first. Counts
+        ``published_<output>``.
+
+        Returns:
+            ``time.perf_counter()`` after ``~/detections`` was handed to the middleware (None
+            when it has no subscriber or the node was deactivated meanwhile).
+        """
         pipe = self.pipeline
         pubs = self._pubs
         if "detections" not in pubs:
-            return  # deactivated meanwhile
-        pubs["detections"].publish(conv.frame_result_to_detection3d_array(
-            res, header, pipe.objects, self._class_of))
-        pubs["poses"].publish(conv.frame_result_to_pose_array(res, header))
-        best: dict[int, object] = {}
-        for inst in res.instances:
-            if inst.ok and (inst.detection.obj_id not in best
-                            or inst.estimate.score > best[inst.detection.obj_id].estimate.score):
-                best[inst.detection.obj_id] = inst
+            return None  # deactivated meanwhile
+        counters = self.counters
+        t_det = None
+        pub = pubs["detections"]
+        if pub.get_subscription_count():
+            pub.publish(conv.frame_result_to_detection3d_array(
+                res, header, pipe.objects, self._class_of))
+            t_det = time.perf_counter()
+            counters["published_detections"] += 1
+        pub = pubs["poses"]
+        if pub.get_subscription_count():
+            pub.publish(conv.frame_result_to_pose_array(res, header))
+            counters["published_poses"] += 1
         for oid, inst in best.items():
             pub = self._pose_pubs.get(oid)
-            if pub is not None:
+            if pub is not None and pub.get_subscription_count():
                 pub.publish(conv.pose_stamped(inst.pose, header))
-        if "markers" in pubs and pubs["markers"].get_subscription_count() > 0:
+                counters["published_pose_topics"] += 1
+        pub = pubs.get("markers")
+        if pub is not None and pub.get_subscription_count():
             from surfemb_ros.markers import markers
 
-            pubs["markers"].publish(markers(res, header, names, pipe.meshes))
-        if "overlay" in pubs and pubs["overlay"].get_subscription_count() > 0:
+            pub.publish(markers(res, header, self._names, pipe.meshes))
+            counters["published_markers"] += 1
+        pub = pubs.get("overlay")
+        if pub is not None and pub.get_subscription_count():
             from surfemb_ros.markers import overlay
 
-            img = overlay(frame.rgb, frame.K, res, pipe.objects, names)
-            pubs["overlay"].publish(conv.numpy_to_image(img, "rgb8", header))
-            self.counters["overlays"] += 1
-        if "tf" in pubs:
+            img = overlay(frame.rgb, frame.K, res, pipe.objects, self._names)
+            pub.publish(conv.numpy_to_image(img, "rgb8", header))
+            counters["overlays"] += 1
+        pub = pubs.get("tf")
+        if pub is not None and pub.get_subscription_count():
             seen: Counter = Counter()
             tfs = []
             for inst in res.instances:
                 if not inst.ok:
                     continue
                 oid = inst.detection.obj_id
-                child = f"{topic_name(names.get(oid, str(oid)))}_{seen[oid]}"
+                child = f"{self._frame_names.get(oid, oid)}_{seen[oid]}"
                 seen[oid] += 1
                 tfs.append(conv.transform_stamped(inst.pose, header, child))
             if tfs:
-                pubs["tf"].publish(TFMessage(transforms=tfs))
+                pub.publish(TFMessage(transforms=tfs))
+                counters["published_tf"] += 1
+        return t_det
 
     def _publish_diagnostics(self, force: bool = False) -> None:
+        """Publish ``/diagnostics`` now (``force``: even without a subscriber).
+
+        Called by a timer every ``diagnostics_period`` seconds (a fixed rate, as
+        diagnostic_updater does), after every frame when the period is 0, at activation, and
+        by the bag replay to flush them.
+        """
         pub = self._pubs.get("diagnostics")
-        if pub is None:
+        if pub is None or not (force or pub.get_subscription_count()):
             return
-        now = time.monotonic()
-        if not force and now - self._last_diag < self._p("diagnostics_period"):
-            return
-        self._last_diag = now
         counters = {k: int(v) for k, v in sorted(self.counters.items())}
         counters.update({f"sync_dropped_{k}": v for k, v in self.sync.dropped.items()})
         res = self.last_result
@@ -580,6 +654,14 @@ class SurfEmbNode(LifecycleNode):
              **{f"node_{k}": v for k, v in self.last_overhead.items()}},
             counters, self._last_failures,
             pipe.load_errors if pipe is not None else {}))
+
+    def _restart_diagnostics_timer(self, period: float) -> None:
+        """(Re)create the timer that publishes ``/diagnostics`` every ``period`` s (none for 0)."""
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        if period > 0.0 and "diagnostics" in self._pubs:
+            self._diag_timer = self.create_timer(period, self._publish_diagnostics)
 
 
 def replace_depth(qos: QoSProfile, depth: int) -> QoSProfile:

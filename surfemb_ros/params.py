@@ -137,8 +137,8 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("publish_tf", True, "publish object frames <object name>_<instance> on /tf",
               read_only=True),
     ParamSpec("publish_diagnostics", True, "publish /diagnostics", read_only=True),
-    ParamSpec("diagnostics_period", 1.0, "at most one /diagnostics message per this many "
-              "seconds (0: every frame)", (0.0, 3600.0)),
+    ParamSpec("diagnostics_period", 1.0, "publish /diagnostics every this many seconds (a "
+              "timer, frames or not; 0: after every frame instead)", (0.0, 3600.0)),
     ParamSpec("warn_throttle", 5.0, "the same kind of warning is logged at most once per this "
               "many seconds (with a count of the suppressed ones)", (0.0, 3600.0)),
 )

@@ -167,6 +167,8 @@ class NodeGraph:
                                         namespace=self.ns or None)
         self.received: dict[str, list] = defaultdict(list)
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # notified on every received output
+        self.last_publish_s: float = 0.0  # seconds the last publish() call took
         self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics, record)
         if executor_threads > 1:
             self.executor = MultiThreadedExecutor(num_threads=executor_threads,
@@ -233,9 +235,23 @@ class NodeGraph:
 
     def _keep(self, key: str):
         def cb(msg):
-            with self._lock:
-                self.received[key].append((time.perf_counter(), msg))
+            t = time.perf_counter()
+            with self._arrived:
+                self.received[key].append((t, msg))
+                self._arrived.notify_all()
         return cb
+
+    def wait_count(self, key: str, n: int, timeout: float = 30.0) -> bool:
+        """Wait until ``n`` messages of output ``key`` arrived (woken by their arrival, no
+        polling); False after ``timeout`` seconds."""
+        end = time.monotonic() + timeout
+        with self._arrived:
+            while len(self.received[key]) < n:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._arrived.wait(left)
+            return True
 
     def subscribe_overlay(self) -> None:
         """Subscribe to ``~/debug/overlay`` (the node draws it only while someone does)."""
@@ -284,6 +300,7 @@ class NodeGraph:
         t = time.perf_counter()
         for topic, m in items:
             self.pubs[topic].publish(m)
+        self.last_publish_s = time.perf_counter() - t
         return t
 
     def call(self, srv_type, name: str, request, timeout: float = 20.0):

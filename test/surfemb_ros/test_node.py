@@ -185,6 +185,48 @@ def test_overlay_only_while_subscribed(graph, frame):
         graph.unsubscribe_overlay()
 
 
+def test_outputs_are_built_only_for_subscribers_and_diagnostics_run_on_a_timer(oracle, frame):
+    """A downstream that takes ~/detections only: the node builds nothing else per frame (no
+    poses, pose topics, /tf, markers), ~/detections still equals the core, and /diagnostics
+    come from the node's timer at the set period, with or without frames."""
+    params = dict(FAST_PARAMS, diagnostics_period=0.2)
+    g = NodeGraph(oracle, params, namespace="/sub", record=("detections", "diagnostics"))
+    try:
+        assert g.change_state(label="configure").success
+        assert g.change_state(label="activate").success
+        assert g.wait_connected()
+        n0 = g.count("diagnostics")
+        time.sleep(1.2)  # no frame: the timer alone publishes (about 6 in 1.2 s)
+        assert 3 <= g.count("diagnostics") - n0 <= 9
+        msgs = frame_messages(frame, 77, 5)
+        g.publish(msgs)
+        assert g.wait_count("detections", 1, 60)
+        _wait_frames(g, 1)
+        c = g.node.counters
+        assert c["published_detections"] == 1
+        for k in ("published_poses", "published_pose_topics", "published_markers",
+                  "overlays"):
+            assert c[k] == 0, (k, dict(c))
+        # /tf is global: another graph of this test run may listen to it
+        tf_subscribed = g.node._pubs["tf"].get_subscription_count() > 0
+        assert c["published_tf"] == int(tf_subscribed)
+        out = g.messages("detections")[-1]
+        direct = [r for r in _direct(oracle, msgs, 77, 5).instances if r.ok]
+        assert [d.results[0].pose.pose for d in out.detections] == [
+            conv.pose_to_msg(r.pose) for r in direct]
+        assert g.wait_for(lambda: any(
+            kv.key == "published_detections" and kv.value == "1"
+            for m in g.messages("diagnostics")[-2:] for st in m.status for kv in st.values), 5)
+        # the period is a live parameter: the timer follows it
+        assert all(r.successful for r in g.set_parameters({"diagnostics_period": 2.0}))
+        time.sleep(0.3)
+        n1 = g.count("diagnostics")
+        time.sleep(1.0)
+        assert g.count("diagnostics") - n1 <= 1
+    finally:
+        g.close()
+
+
 def test_newest_frame_wins_under_a_30_hz_stream(graph, frame):
     """30 frames at 30 Hz while a frame takes far longer than 33 ms: the waiting frame is
     replaced by newer ones (counted), and the last frame published is the last one served."""
