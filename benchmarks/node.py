@@ -20,6 +20,14 @@ thread sleeps on a condition, it does not poll). Per frame (``time.perf_counter`
 * ``node_internal_all_outputs``: hand-over -> every output published, minus core (the
   outputs after ``~/detections`` do not delay it, but they cost the node CPU).
 
+Wall-clock figures on a shared machine include waiting for a CPU (and for the GIL), so the
+CPU time is reported too: ``node_cpu`` (the node's own code up to ``~/detections``, per
+thread: input callbacks, conversion, building and publishing ``~/detections``; not rclpy's
+executor) and ``process_cpu_overhead`` (CPU of the whole benchmark process from the driver's
+publish to the driver's callback, every thread, minus the core's own CPU and minus the
+process's idle background CPU rate (measured for 3 s before the frames:
+``process_idle_cpu_ms_per_s``) times the frame's latency).
+
 ``--outputs detections`` (a downstream node takes ``~/detections`` only: the node builds the
 other outputs only while they have subscribers), ``all`` (poses, pose topics, markers, /tf and
 /diagnostics subscribed too; not the overlay image), ``both`` (default, one after the other).
@@ -150,6 +158,11 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
     g = _graph(BENCH_PARAMS, outputs)
     out = {}
     try:
+        # the process's background CPU while idle (executor time-outs, middleware threads)
+        time.sleep(0.5)
+        c0, t0 = time.process_time(), time.perf_counter()
+        time.sleep(3.0)
+        idle_cpu = (time.process_time() - c0) / (time.perf_counter() - t0)  # s per s
         objects = g.node.pipeline.objects
         sec = 100
         for n in counts:
@@ -159,13 +172,16 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
                 sec += 1
                 _stamp(msgs, sec)
                 k = g.count("detections")
+                c_pub = time.process_time()
                 t_pub = g.publish(msgs)
                 t_pub_end = t_pub + g.last_publish_s
                 assert g.wait_count("detections", k + 1, 300), "no ~/detections"
                 t_recv = g.received["detections"][k][0]
+                c_recv = time.process_time()  # (a little after t_recv: the wake-up)
                 assert g.wait_for(lambda s=sec: g.node.latencies and
                                   g.node.latencies[-1].stamp_ns == s * 10**9, 10)
                 ft = g.node.latencies[-1]
+                st = ft.stages
                 if r == 0:
                     continue
                 lat = t_recv - t_pub
@@ -176,6 +192,11 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
                     "node_to_detections": ft.t_detections - ft.t_in - ft.core_s,
                     "node_all_outputs": ft.latency_s - ft.core_s,
                     "dds_out": t_recv - ft.t_detections,
+                    # CPU: the node's own code up to ~/detections, and the whole process's
+                    # (driver, middleware threads, executor, node) beside the core's
+                    "node_cpu": st["cpu_inputs"] + st["cpu_convert"] + st["cpu_detections_out"],
+                    "process_cpu_overhead": (c_recv - c_pub) - st["cpu_core"]
+                    - idle_cpu * (t_recv - t_pub),
                     **{f"stage_{k}": v for k, v in ft.stages.items()},
                 })
             med = {k: _ms(np.median([r_[k] for r_ in rows])) for k in rows[0]}
@@ -193,6 +214,9 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
                 "dds_in_ms_median": med["dds_in"],
                 "driver_publish_ms_median": med["driver_publish"],
                 "dds_out_ms_median": med["dds_out"],
+                "node_cpu_ms_median": med["node_cpu"],
+                "process_cpu_overhead_ms_median": med["process_cpu_overhead"],
+                "process_idle_cpu_ms_per_s": _ms(idle_cpu),
                 "p90_ms": p90,
                 "node_stage_ms_median": {k[6:]: v for k, v in med.items()
                                          if k.startswith("stage_")},
@@ -207,7 +231,9 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
                   f"{o['driver_publish_ms_median']:.2f}) + node "
                   f"{o['node_internal_overhead_ms_median']:.2f} + out "
                   f"{o['dds_out_ms_median']:.2f}; node with every output "
-                  f"{o['node_internal_all_outputs_ms_median']:.2f}; stages "
+                  f"{o['node_internal_all_outputs_ms_median']:.2f}; CPU: node "
+                  f"{o['node_cpu_ms_median']:.2f}, process beside the core "
+                  f"{o['process_cpu_overhead_ms_median']:.2f}; stages "
                   f"{o['node_stage_ms_median']}", flush=True)
     finally:
         g.close()

@@ -95,7 +95,12 @@ class FrameTiming(NamedTuple):
         stages: seconds per node stage: ``handoff`` (``t_in`` -> the inference thread takes
             the frame), ``convert`` (messages -> ``FrameInput``), ``core`` (the call of
             ``process`` as the node sees it), ``outputs`` (every output built and published),
-            ``detections_out`` (end of ``core`` -> ``~/detections`` handed to the middleware).
+            ``detections_out`` (end of ``core`` -> ``~/detections`` handed to the middleware);
+            and CPU seconds of the node's own code (``time.thread_time``, so waiting for the
+            CPU or the GIL is not in them; rclpy's executor and the middleware are not either):
+            ``cpu_inputs`` (the frame's input callbacks: reading the bytes, synchronising),
+            ``cpu_convert``, ``cpu_core`` (the pipeline, this thread only),
+            ``cpu_detections_out``, ``cpu_outputs``.
         t_in: ``time.perf_counter()`` when the frame's last message was handed over (in the
             subscription callback, after synchronisation).
         t_detections: ``time.perf_counter()`` when ``publish`` of ``~/detections`` returned
@@ -167,7 +172,8 @@ class SurfEmbNode(LifecycleNode):
         self._pubs: dict[str, object] = {}
         self._pose_pubs: dict[int, object] = {}
         self._cond = threading.Condition()
-        self._slot: tuple[SyncedFrame, float] | None = None
+        self._slot: tuple[SyncedFrame, float, float] | None = None
+        self._in_cpu = 0.0  # CPU seconds of input callbacks since the last hand-over
         self._stop = False
         self._busy = False
         self._worker: threading.Thread | None = None
@@ -396,7 +402,16 @@ class SurfEmbNode(LifecycleNode):
         return cb
 
     def _on_msg(self, topic: str, msg) -> None:
-        """One input message: serialised bytes (the node's raw subscriptions) or a message."""
+        """One input message: serialised bytes (the node's raw subscriptions) or a message.
+
+        The callback's CPU time accumulates until a frame is handed over (``cpu_inputs``)."""
+        c0 = time.thread_time()
+        try:
+            self._on_msg_inner(topic, msg, c0)
+        finally:
+            self._in_cpu += time.thread_time() - c0
+
+    def _on_msg_inner(self, topic: str, msg, c0: float) -> None:
         self.counters[f"received_{topic}"] += 1
         try:
             msg = cdr.read_input(topic, msg, INPUT_TYPES[topic])
@@ -415,7 +430,10 @@ class SurfEmbNode(LifecycleNode):
         with self._cond:
             if self._slot is not None:
                 self.counters["frames_dropped"] += 1  # the newest frame wins
-            self._slot = (frame, time.perf_counter())
+            t_in = time.perf_counter()
+            so_far = time.thread_time() - c0  # this callback's CPU so far: this frame's;
+            cpu_in, self._in_cpu = self._in_cpu + so_far, -so_far  # the rest: the next one's
+            self._slot = (frame, t_in, cpu_in)
             self._cond.notify()
 
     def idle(self) -> bool:
@@ -440,12 +458,12 @@ class SurfEmbNode(LifecycleNode):
                     self._cond.wait()
                 if self._stop:
                     return
-                frame, t_in = self._slot
+                frame, t_in, cpu_in = self._slot
                 self._slot = None
                 self._busy = True
             try:
                 self._apply_pending()
-                self._process(frame, t_in, time.perf_counter())
+                self._process(frame, t_in, time.perf_counter(), cpu_in)
             except Exception as err:  # never let one frame end the thread
                 self.counters["errors"] += 1
                 self._warn("error", f"frame {frame.stamp_ns} failed: {type(err).__name__}: "
@@ -527,11 +545,13 @@ class SurfEmbNode(LifecycleNode):
         return {oid: pose for oid, (t, pose) in self._last_poses.items()
                 if 0 <= stamp - t <= max_age}
 
-    def _process(self, f: SyncedFrame, t_in: float, t_start: float | None = None) -> None:
+    def _process(self, f: SyncedFrame, t_in: float, t_start: float | None = None,
+                 cpu_in: float = 0.0) -> None:
         pipe = self.pipeline
         if pipe is None:
             return
         t_start = time.perf_counter() if t_start is None else t_start
+        c_start = time.thread_time()
         frame = self._frame_input(f)
         self.counters["frames_received"] += 1
         if frame is None:
@@ -539,9 +559,9 @@ class SurfEmbNode(LifecycleNode):
             return
         header = conv.header_msg(f.image.header)
         st = header.stamp
-        t_conv = time.perf_counter()
+        t_conv, c_conv = time.perf_counter(), time.thread_time()
         res = pipe.process(frame, (self._p("seed"), st.sec, st.nanosec), self._priors(f.stamp_ns))
-        t_core = time.perf_counter()
+        t_core, c_core = time.perf_counter(), time.thread_time()
         names = self._names
         failures = {}
         best: dict[int, object] = {}  # obj_id -> its best-scoring instance
@@ -556,12 +576,18 @@ class SurfEmbNode(LifecycleNode):
                 oid = inst.detection.obj_id
                 if oid not in best or inst.estimate.score > best[oid].estimate.score:
                     best[oid] = inst
-        t_det = self._publish(res, header, frame, best)
-        t_end = time.perf_counter()
+        t_det, c_det = self._publish(res, header, frame, best)
+        t_end, c_end = time.perf_counter(), time.thread_time()
         latency = t_end - t_in
-        self.last_overhead = {"handoff": t_start - t_in, "convert": t_conv - t_start,
-                              "core": t_core - t_conv, "outputs": t_end - t_core,
-                              "detections_out": (t_det if t_det is not None else t_end) - t_core}
+        self.last_overhead = {
+            "handoff": t_start - t_in, "convert": t_conv - t_start, "core": t_core - t_conv,
+            "outputs": t_end - t_core,
+            "detections_out": (t_det if t_det is not None else t_end) - t_core,
+            # CPU seconds of the node's own code (thread CPU time; rclpy's executor and the
+            # middleware not included): input callbacks of this frame, conversion, outputs
+            "cpu_inputs": cpu_in, "cpu_convert": c_conv - c_start, "cpu_core": c_core - c_conv,
+            "cpu_detections_out": (c_det if c_det is not None else c_end) - c_core,
+            "cpu_outputs": c_end - c_core}
         self.counters["frames_processed"] += 1
         self.last_result = res
         self.last_latency_s = latency
@@ -574,26 +600,28 @@ class SurfEmbNode(LifecycleNode):
             self._publish_diagnostics()  # every frame; otherwise the timer publishes
 
     # ------------------------------------------------------------------ outputs
-    def _publish(self, res, header, frame: FrameInput, best: dict) -> float | None:
+    def _publish(self, res, header, frame: FrameInput,
+                 best: dict) -> tuple[float | None, float | None]:
         """Build and publish the outputs, each only while it has a subscriber (building rclpy
         messages is the node's largest per-frame cost); ``~/detections`` first. Counts
         ``published_<output>``.
 
         Returns:
-            ``time.perf_counter()`` after ``~/detections`` was handed to the middleware (None
-            when it has no subscriber or the node was deactivated meanwhile).
+            (``time.perf_counter()``, ``time.thread_time()``) after ``~/detections`` was
+            handed to the middleware ((None, None) when it has no subscriber or the node was
+            deactivated meanwhile).
         """
         pipe = self.pipeline
         pubs = self._pubs
         if "detections" not in pubs:
-            return None  # deactivated meanwhile
+            return None, None  # deactivated meanwhile
         counters = self.counters
-        t_det = None
+        t_det = c_det = None
         pub = pubs["detections"]
         if pub.get_subscription_count():
             pub.publish(conv.frame_result_to_detection3d_array(
                 res, header, pipe.objects, self._class_of))
-            t_det = time.perf_counter()
+            t_det, c_det = time.perf_counter(), time.thread_time()
             counters["published_detections"] += 1
         pub = pubs["poses"]
         if pub.get_subscription_count():
@@ -631,7 +659,7 @@ class SurfEmbNode(LifecycleNode):
             if tfs:
                 pub.publish(TFMessage(transforms=tfs))
                 counters["published_tf"] += 1
-        return t_det
+        return t_det, c_det
 
     def _publish_diagnostics(self, force: bool = False) -> None:
         """Publish ``/diagnostics`` now (``force``: even without a subscriber).

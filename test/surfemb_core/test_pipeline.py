@@ -223,9 +223,13 @@ def test_load_pipeline_with_the_embedded_checkpoint(tmp_path, frame):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "measured 16:40 UTC: on rendered 64-96 px crops of the demo objects the Laplace covariance "
-    "of pose.uncertainty is capped (1 diameter) along the viewing ray and not monotone in the "
-    "oracle's sharpness; the core-level check is test_pose_uncertainty.py (helper U)"))
+    "measured 19:40 UTC (current estimator): at the refined pose of rendered pipeline crops the "
+    "Laplace covariance has 1-3 of its 6 directions clipped at the 1-diameter cap even for the "
+    "SHARP oracle (poses within 0.02-0.07 d), at 64, 96 and 128 px, 1,500 or 5,000 surface "
+    "samples, oracle noise 0.05 or 0, CHEAP or the default EstimatorConfig; the traces are then "
+    "set by the cap and the blurred one (query scale 5 or 10) is smaller in 1-3 of the 6 "
+    "comparisons per setting. The property holds at a fixed pose with nothing clipped: "
+    "test_pose_uncertainty.py::test_covariance_is_larger_for_a_blurred_oracle"))
 def test_covariance_is_larger_for_a_blurred_oracle(frame):
     """End to end through the pipeline: flatter correspondence distributions (a blurred
     oracle: queries 4x smaller, so each pixel's distribution over the surface is wider) give
@@ -288,12 +292,18 @@ def test_warm_start_reaches_the_estimator_at_equal_accuracy(warm_cold):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "measured 16:45 UTC (load 12): with 64 px crops the estimator's time is dominated by "
-    "refinement and a per-crop sampling set-up that the prior does not shorten; warm start saved "
-    "about 10 %, not 20 %"))
 def test_warm_start_cuts_the_estimator_time(warm_cold):
+    """The pipeline's estimator CPU time per frame (the estimates' own ``cpu_timings``, summed
+    over the frame's crops; CPU, not wall time, which on a shared machine measures the load)
+    is at least 20 % lower with the previous poses as priors (accuracy: the test above).
+
+    Measured 19:45 UTC (load 6.8, 1 torch thread): cold 1.40 s, warm 0.90 s CPU (-35 %);
+    wall 1.65 s -> 1.15 s."""
     cold, warm, _, _ = warm_cold
-    t_cold = np.median([r.timings["estimate"] for r in cold])
-    t_warm = np.median([r.timings["estimate"] for r in warm])
+
+    def cpu(r):
+        return sum(i.estimate.cpu_timings["total"] for i in r.instances)
+
+    t_cold = np.median([cpu(r) for r in cold])
+    t_warm = np.median([cpu(r) for r in warm])
     assert t_warm < 0.8 * t_cold, (t_warm, t_cold)
