@@ -223,7 +223,7 @@ def test_load_pipeline_with_the_embedded_checkpoint(tmp_path, frame):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "measured 19:40 UTC (current estimator): at the refined pose of rendered pipeline crops the "
+    "measured 19:25 UTC (current estimator): at the refined pose of rendered pipeline crops the "
     "Laplace covariance has 1-3 of its 6 directions clipped at the 1-diameter cap even for the "
     "SHARP oracle (poses within 0.02-0.07 d), at 64, 96 and 128 px, 1,500 or 5,000 surface "
     "samples, oracle noise 0.05 or 0, CHEAP or the default EstimatorConfig; the traces are then "
@@ -297,7 +297,7 @@ def test_warm_start_cuts_the_estimator_time(warm_cold):
     over the frame's crops; CPU, not wall time, which on a shared machine measures the load)
     is at least 20 % lower with the previous poses as priors (accuracy: the test above).
 
-    Measured 19:45 UTC (load 6.8, 1 torch thread): cold 1.40 s, warm 0.90 s CPU (-35 %);
+    Measured 19:30 UTC (load 6.8, 1 torch thread): cold 1.40 s, warm 0.90 s CPU (-35 %);
     wall 1.65 s -> 1.15 s."""
     cold, warm, _, _ = warm_cold
 
