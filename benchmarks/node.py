@@ -26,7 +26,9 @@ thread: input callbacks, conversion, building and publishing ``~/detections``; n
 executor) and ``process_cpu_overhead`` (CPU of the whole benchmark process from the driver's
 publish to the driver's callback, every thread, minus the core's own CPU and minus the
 process's idle background CPU rate (measured for 3 s before the frames:
-``process_idle_cpu_ms_per_s``) times the frame's latency).
+``process_idle_cpu_ms_per_s``) times the frame's latency). It also holds the CPU of any
+helper threads the core itself starts (OpenBLAS), which ``cpu_core`` (the inference thread's
+CPU) does not, so it is an upper bound of the CPU around the core.
 
 ``--outputs detections`` (a downstream node takes ``~/detections`` only: the node builds the
 other outputs only while they have subscribers), ``all`` (poses, pose topics, markers, /tf and
