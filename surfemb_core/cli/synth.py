@@ -49,6 +49,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar=("MIN", "MAX"), help="projected diameter / image height range")
     p.add_argument("--depth-scale", type=float, default=d.depth_scale,
                    help="mm per depth png unit (default 0.1)")
+    real = p.add_argument_group("closer to real photographs (all off by default)")
+    real.add_argument("--shadows", action="store_true",
+                      help="shadow mapping from the strongest light of each image")
+    real.add_argument("--support-plane", action="store_true",
+                      help="tabletop scenes: objects rest in stable poses on a random plane")
+    real.add_argument("--sensor-effects", type=float, default=d.sensor_effects, metavar="P",
+                      help="probability of each camera effect (exposure, white balance, defocus, "
+                           "noise, JPEG); 0 = none")
+    real.add_argument("--extra-backgrounds", action="store_true",
+                      help="more background texture kinds (wood, tiles, blobs, weave)")
+    real.add_argument("--realistic", action="store_true",
+                      help="all of the above (--sensor-effects 0.5 unless given)")
     p.add_argument("--config", default=None,
                    help="JSON file of SynthConfig fields (overrides the flags above)")
     p.add_argument("--max-new", type=int, default=None,
@@ -60,8 +72,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def run(args: argparse.Namespace) -> int:
+def synth_config(args: argparse.Namespace):
+    """The ``SynthConfig`` of the parsed flags (``--config`` JSON fields override them)."""
     from surfemb_core.data.synth.config import SynthConfig
+
+    fields = dict(
+        seed=args.seed, width=args.width, height=args.height,
+        images_per_scene=args.images_per_scene, targets_per_image=tuple(args.targets),
+        distractors_per_image=tuple(args.n_distractors), fx_range=tuple(args.fx),
+        size_range=tuple(args.size), depth_scale=args.depth_scale,
+        shadows=args.shadows or args.realistic,
+        support_plane=args.support_plane or args.realistic,
+        sensor_effects=args.sensor_effects if args.sensor_effects > 0 or not args.realistic
+        else 0.5,
+        extra_backgrounds=args.extra_backgrounds or args.realistic,
+    )
+    if args.config:
+        path = Path(args.config)
+        if not path.is_file():
+            from surfemb_core.errors import MissingFileError
+
+            raise MissingFileError(path, "synth config JSON")
+        fields.update(json.loads(path.read_text()))
+    return SynthConfig.from_dict(fields)
+
+
+def run(args: argparse.Namespace) -> int:
     from surfemb_core.data.synth.run import generate_dataset, load_object_set, summary_dict
     from surfemb_core.errors import ConfigError
 
@@ -87,20 +123,7 @@ def run(args: argparse.Namespace) -> int:
         if clash:
             raise ConfigError(f"--distractors ids {clash} clash with the object ids of {src}")
         distractors.update(extra)
-    fields = dict(
-        seed=args.seed, width=args.width, height=args.height,
-        images_per_scene=args.images_per_scene, targets_per_image=tuple(args.targets),
-        distractors_per_image=tuple(args.n_distractors), fx_range=tuple(args.fx),
-        size_range=tuple(args.size), depth_scale=args.depth_scale,
-    )
-    if args.config:
-        path = Path(args.config)
-        if not path.is_file():
-            from surfemb_core.errors import MissingFileError
-
-            raise MissingFileError(path, "synth config JSON")
-        fields.update(json.loads(path.read_text()))
-    cfg = SynthConfig.from_dict(fields)
+    cfg = synth_config(args)
     workers = args.workers if args.workers is not None else max(1, min(2, os.cpu_count() or 1))
 
     def _on_term(signum, frame):  # SIGTERM as Ctrl-C: commit what is done, then exit

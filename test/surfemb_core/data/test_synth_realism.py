@@ -153,3 +153,25 @@ def test_saved_config_lists_the_options_only_when_used():
         SynthConfig(sensor_effects=2.0)
     with pytest.raises(ConfigError):
         SynthConfig(plane_elevation_deg=(60, 30))
+
+
+
+def test_cli_flags_reach_the_config(tmp_path):
+    """`surfemb synth --realistic` (and each flag alone) sets the generator's options."""
+    import argparse
+    import json
+
+    from surfemb_core.cli.synth import add_arguments, synth_config
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    base = ["--out", str(tmp_path), "--images", "1"]
+    assert synth_config(p.parse_args(base)) == SynthConfig()
+    cfg = synth_config(p.parse_args(base + ["--realistic"]))
+    assert cfg.shadows and cfg.support_plane and cfg.extra_backgrounds
+    assert cfg.sensor_effects == 0.5
+    cfg = synth_config(p.parse_args(base + ["--sensor-effects", "0.2", "--shadows"]))
+    assert cfg == SynthConfig(sensor_effects=0.2, shadows=True)
+    (tmp_path / "c.json").write_text(json.dumps({"support_plane": True}))
+    cfg = synth_config(p.parse_args(base + ["--config", str(tmp_path / "c.json")]))
+    assert cfg == SynthConfig(support_plane=True)
