@@ -1,4 +1,5 @@
-"""Reading the node's four input messages straight from their serialised (CDR) bytes.
+"""Reading the node's four input messages straight from their serialised (CDR) bytes, and
+writing its ``~/detections`` as such (:class:`Writer`).
 
 The node subscribes to its inputs with ``raw=True``: rclpy then hands over the serialised
 message instead of building a Python message object field by field, which for a
@@ -25,7 +26,8 @@ import numpy as np
 
 from surfemb_core.errors import SurfEmbError
 
-__all__ = ["CdrError", "read_camera_info", "read_detections", "read_image", "read_input"]
+__all__ = ["CdrError", "Writer", "read_camera_info", "read_detections", "read_image",
+           "read_input"]
 
 
 class CdrError(SurfEmbError, ValueError):
@@ -210,6 +212,50 @@ def read_detections(data: bytes | memoryview) -> Detection2DArrayView:
         bbox = _Obj(center=_Obj(position=_Obj(x=x, y=y), theta=theta), size_x=sx, size_y=sy)
         dets.append(_Obj(header=dh, results=results, bbox=bbox, id=r.string()))
     return Detection2DArrayView(header, dets)
+
+
+class Writer:
+    """Plain CDR (little endian, encapsulation 00 01) writer of a message, field by field in
+    declaration order; padding bytes are zero."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self):
+        self.buf = bytearray(b"\x00\x01\x00\x00")
+
+    def _align(self, n: int) -> None:
+        pad = -(len(self.buf) - 4) % n
+        if pad:
+            self.buf += bytes(pad)
+
+    def uint32(self, v: int) -> None:
+        self._align(4)
+        self.buf += _STRUCTS["<"]["I"].pack(v)
+
+    def string(self, s: str) -> None:
+        b = s.encode("utf-8")
+        self.uint32(len(b) + 1)
+        self.buf += b
+        self.buf += b"\x00"
+
+    def header(self, h) -> None:
+        """A ``std_msgs/Header`` (or view)."""
+        self._align(4)
+        self.buf += _STRUCTS["<"]["iI"].pack(h.stamp.sec, h.stamp.nanosec)
+        self.string(h.frame_id)
+
+    def float64s(self, values) -> None:
+        """Consecutive float64 fields (a tuple of floats)."""
+        self._align(8)
+        self.buf += struct.pack(f"<{len(values)}d", *values)
+
+    def float64_array(self, arr: np.ndarray) -> None:
+        """A fixed-size ``float64[N]`` field."""
+        self._align(8)
+        self.buf += np.ascontiguousarray(arr, dtype="<f8").tobytes()
+
+    def getvalue(self) -> bytes:
+        return bytes(self.buf)
 
 
 _READERS = {"image": read_image, "depth": read_image, "camera_info": read_camera_info,

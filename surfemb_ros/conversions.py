@@ -63,6 +63,7 @@ __all__ = [
     "detection3d_array_to_instances",
     "detections2d_to_msg",
     "frame_result_to_detection3d_array",
+    "frame_result_to_detection3d_array_cdr",
     "frame_result_to_pose_array",
     "ground_truth_to_detection3d_array",
     "header_msg",
@@ -376,16 +377,21 @@ def _quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
     ])
 
 
-def _fill_pose(msg, pose: CorePose):
-    """Write a core ``Pose`` (mm) into a ``geometry_msgs/Pose`` or ``Transform`` (metres)."""
+def _pose_floats(pose: CorePose) -> tuple[float, ...]:
+    """(x, y, z (m), qx, qy, qz, qw) of a core ``Pose`` (mm): the numbers of every pose field
+    this module writes, whether into a message or into CDR bytes."""
     x, y, z, w = _quat_xyzw(pose.R_cam_obj)
     tx, ty, tz = np.asarray(pose.t_cam_obj, dtype=np.float64).tolist()
+    return tx / MM_PER_M, ty / MM_PER_M, tz / MM_PER_M, x, y, z, w
+
+
+def _fill_pose(msg, pose: CorePose):
+    """Write a core ``Pose`` (mm) into a ``geometry_msgs/Pose`` or ``Transform`` (metres)."""
     if isinstance(msg, Transform):
         p, o = msg.translation, msg.rotation
     else:
         p, o = msg.position, msg.orientation
-    p.x, p.y, p.z = tx / MM_PER_M, ty / MM_PER_M, tz / MM_PER_M
-    o.x, o.y, o.z, o.w = x, y, z, w
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = _pose_floats(pose)
     return msg
 
 
@@ -464,21 +470,26 @@ def _box_of(obj) -> tuple[tuple[float, float, float], tuple[float, float, float]
     return _BOX[key]
 
 
-def _fill_bbox3d(box: BoundingBox3D, obj, pose: CorePose) -> BoundingBox3D:
-    """Mesh-aligned bounding box at ``pose``: centre pose and size, metres (written into
-    ``box``; only the centre, the object's origin, without a mesh)."""
+def _bbox_floats(obj, pose: CorePose) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """(centre pose as :func:`_pose_floats`, size (m)) of the mesh-aligned box at ``pose``
+    (without a mesh: the object's origin and size 0)."""
     if obj is None:
-        _fill_pose(box.center, pose)
-        return box
-    (cx, cy, cz), (sx, sy, sz) = _box_of(obj)
+        return _pose_floats(pose), (0.0, 0.0, 0.0)
+    (cx, cy, cz), size = _box_of(obj)
     (r0, r1, r2) = np.asarray(pose.R_cam_obj, dtype=np.float64).tolist()
     tx, ty, tz = np.asarray(pose.t_cam_obj, dtype=np.float64).tolist()
     x, y, z, w = _quat_xyzw(pose.R_cam_obj)
+    return ((r0[0] * cx + r0[1] * cy + r0[2] * cz + tx) / MM_PER_M,
+            (r1[0] * cx + r1[1] * cy + r1[2] * cz + ty) / MM_PER_M,
+            (r2[0] * cx + r2[1] * cy + r2[2] * cz + tz) / MM_PER_M, x, y, z, w), size
+
+
+def _fill_bbox3d(box: BoundingBox3D, obj, pose: CorePose) -> BoundingBox3D:
+    """Mesh-aligned bounding box at ``pose``: centre pose and size, metres (written into
+    ``box``; only the centre, the object's origin, without a mesh)."""
+    c, (sx, sy, sz) = _bbox_floats(obj, pose)
     p, o = box.center.position, box.center.orientation
-    p.x = (r0[0] * cx + r0[1] * cy + r0[2] * cz + tx) / MM_PER_M
-    p.y = (r1[0] * cx + r1[1] * cy + r1[2] * cz + ty) / MM_PER_M
-    p.z = (r2[0] * cx + r2[1] * cy + r2[2] * cz + tz) / MM_PER_M
-    o.x, o.y, o.z, o.w = x, y, z, w
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = c
     s = box.size
     s.x, s.y, s.z = sx, sy, sz
     return box
@@ -498,6 +509,18 @@ def _fill_hypothesis(h: ObjectHypothesisWithPose, class_id: str, score: float,
     return h
 
 
+def _hypotheses(inst: InstanceResult) -> list[tuple[CorePose, float, np.ndarray | None]]:
+    """(pose, score, covariance) of a ``Detection3D``'s results: the final pose with the
+    estimator's score and covariance, then the other distinct hypotheses (non-finite scores
+    as -1e300) without covariance."""
+    out = [(inst.pose, float(inst.estimate.score), inst.covariance)]
+    for alt in inst.alternatives[1:]:
+        ps = _alt_pose_score(alt)
+        if ps is not None:
+            out.append((ps[0], ps[1] if math.isfinite(ps[1]) else -1e300, None))
+    return out
+
+
 def instance_to_detection3d(
     inst: InstanceResult, header: Header, objects: Mapping[int, object] | None = None,
     class_ids: Mapping[int, str] | None = None,
@@ -514,16 +537,8 @@ def instance_to_detection3d(
     det = Detection3D()
     det.header = header
     det.id = inst.detection.det_id
-    results = [_fill_hypothesis(ObjectHypothesisWithPose(), cid, float(inst.estimate.score),
-                                inst.pose, inst.covariance)]
-    for alt in inst.alternatives[1:]:
-        ps = _alt_pose_score(alt)
-        if ps is None:
-            continue
-        results.append(_fill_hypothesis(ObjectHypothesisWithPose(), cid,
-                                        ps[1] if math.isfinite(ps[1]) else -1e300, ps[0],
-                                        None))
-    det.results = results
+    det.results = [_fill_hypothesis(ObjectHypothesisWithPose(), cid, score, pose, cov)
+                   for pose, score, cov in _hypotheses(inst)]
     _fill_bbox3d(det.bbox, (objects or {}).get(obj_id), inst.pose)
     return det
 
@@ -538,6 +553,41 @@ def frame_result_to_detection3d_array(
     arr.detections = [instance_to_detection3d(r, header, objects, class_ids)
                       for r in result.instances if r.ok]
     return arr
+
+
+def frame_result_to_detection3d_array_cdr(
+    result: FrameResult, header: Header, objects: Mapping[int, object] | None = None,
+    class_ids: Mapping[int, str] | None = None,
+) -> bytes:
+    """:func:`frame_result_to_detection3d_array` serialised (plain CDR, little endian), for
+    ``Publisher.publish(bytes)``: the same numbers from the same helpers, without building
+    the rclpy message objects (for ten instances with two hypotheses each, several times
+    cheaper; ``test_cdr.py`` checks that rclpy deserialises it to the message, field by
+    field)."""
+    from surfemb_ros.cdr import Writer
+
+    w = Writer()
+    oks = [r for r in result.instances if r.ok]
+    w.header(header)
+    w.uint32(len(oks))
+    zeros = _ZERO_COV
+    for inst in oks:
+        obj_id = inst.detection.obj_id
+        cid = (class_ids or {}).get(obj_id, str(obj_id))
+        w.header(header)
+        hyps = _hypotheses(inst)
+        w.uint32(len(hyps))
+        for pose, score, cov in hyps:
+            w.string(cid)
+            w.float64s((score,) + _pose_floats(pose))
+            w.float64_array(zeros if cov is None else _covariance_array(cov))
+        c, size = _bbox_floats((objects or {}).get(obj_id), inst.pose)
+        w.float64s(c + tuple(size))
+        w.string(inst.detection.det_id)
+    return w.getvalue()
+
+
+_ZERO_COV = np.zeros(36)
 
 
 def frame_result_to_pose_array(result: FrameResult, header: Header) -> PoseArray:

@@ -619,7 +619,9 @@ class SurfEmbNode(LifecycleNode):
         t_det = c_det = None
         pub = pubs["detections"]
         if pub.get_subscription_count():
-            pub.publish(conv.frame_result_to_detection3d_array(
+            # serialised directly (same numbers as frame_result_to_detection3d_array, which
+            # the tests compare it with), without rclpy's per-field message objects
+            pub.publish(conv.frame_result_to_detection3d_array_cdr(
                 res, header, pipe.objects, self._class_of))
             t_det, c_det = time.perf_counter(), time.thread_time()
             counters["published_detections"] += 1

@@ -246,3 +246,66 @@ def test_header_msg_makes_a_ros_header_of_a_view():
     h = conv.header_msg(cdr.HeaderView(cdr.Stamp(3, 4), "cam"))
     assert isinstance(h, Header) and (h.stamp.sec, h.stamp.nanosec, h.frame_id) == (3, 4, "cam")
     assert conv.header_msg(h) is h
+
+
+def _instances(rng, n: int, with_mesh_objects):
+    """Synthetic estimated instances (poses, scores, covariances incl. inf / NaN, top-k
+    alternatives incl. a non-finite score), plus one without a pose."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from surfemb_core.geometry.pose import Pose
+    from surfemb_core.pipeline import BoxDetection, InstanceResult
+
+    def pose():
+        return Pose(Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
+                    rng.normal(0, 300, 3))
+
+    out = []
+    for i in range(n):
+        cov = rng.normal(size=(6, 6))
+        cov = cov @ cov.T
+        if i % 3 == 1:
+            cov[0, 0] = np.inf
+            cov[2, 4] = np.nan
+        alts = ((pose(), 1.0), (pose(), float(rng.normal())), (pose(), -np.inf))[: i % 4]
+        oid = int(rng.choice(sorted(with_mesh_objects) + [77]))  # 77: no mesh
+        out.append(InstanceResult(
+            BoxDetection(oid, [1.0, 2.0, 30.0, 40.0], 0.9, f"d{i}" if i % 2 else ""),
+            SimpleNamespace(pose=pose(), score=float(rng.normal())), None, alts,
+            None if i % 5 == 4 else cov))
+    out.insert(1, InstanceResult(BoxDetection(1, [0.0, 0.0, 5.0, 5.0], 0.5, "x"), None,
+                                 "skipped"))
+    return tuple(out)
+
+
+@pytest.mark.parametrize("n", [0, 1, 10])
+def test_detection3d_array_cdr_deserialises_to_the_message(n):
+    """The node publishes ~/detections as bytes written by the CDR writer: rclpy reads them
+    back to exactly the message the conversion builds (every field, bit for bit)."""
+    from std_msgs.msg import Header
+    from vision_msgs.msg import Detection3DArray
+
+    from surfemb_core.objects.model import load_objects_config
+    from surfemb_core.pipeline import FrameResult, default_objects_file
+
+    objects = load_objects_config(default_objects_file()).objects
+    rng = np.random.default_rng(n)
+    res = FrameResult(_instances(rng, n, objects), {})
+    for frame_id in ("cam_optical", ""):
+        h = Header(frame_id=frame_id)
+        h.stamp.sec, h.stamp.nanosec = -5, 4_000_000_001 % 2**32
+        cids = {1: "mug", 3: "can"}
+        want = conv.frame_result_to_detection3d_array(res, h, objects, cids)
+        got = deserialize_message(conv.frame_result_to_detection3d_array_cdr(res, h, objects,
+                                                                             cids),
+                                  Detection3DArray)
+        assert len(got.detections) == n
+        assert got == want
+        for a, b in zip(got.detections, want.detections):  # spelled out (== on arrays)
+            assert a.id == b.id and a.bbox == b.bbox and len(a.results) == len(b.results)
+            for x, y in zip(a.results, b.results):
+                assert x.pose.pose == y.pose.pose and x.hypothesis == y.hypothesis
+                assert np.asarray(x.pose.covariance).tobytes() == np.asarray(
+                    y.pose.covariance).tobytes()
