@@ -4,6 +4,12 @@
 # Usage: bash scripts/test.sh [PYTEST ARGS...]     e.g. bash scripts/test.sh -q -m slow
 # Every rclpy process the tests start stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=
 # LOCALHOST) and on a domain of its own (ROS_DOMAIN_ID random in 10..99 unless already set).
+#
+# The tests run in SURFEMB_TEST_WORKERS (default 2, at most the CPU count) pytest-xdist worker
+# processes, whole files per worker (--dist loadfile: module fixtures are built once, the tests
+# of one file run in order); worker N uses ROS domains ROS_DOMAIN_ID + 2N and + 2N + 1
+# (test/conftest.py). Your arguments come after these, so `-n 0` runs everything in one process
+# (needed for -s / pdb), and `-p no:xdist` turns the plug-in off.
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -21,8 +27,17 @@ export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 90 + 10))}"
 export NO_ALBUMENTATIONS_UPDATE=1
 echo "[test] ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"
 
+workers="${SURFEMB_TEST_WORKERS:-2}"
+ncpu="$(nproc 2>/dev/null || echo 1)"
+((workers <= ncpu)) || workers=$ncpu
+xdist=()
+if [[ "$*" != *no:xdist* ]] && "$VENV/bin/python" -c "import xdist" 2>/dev/null; then
+  if ((workers > 1)); then xdist=(-n "$workers" --dist loadfile); else xdist=(-n 0); fi
+  echo "[test] $workers pytest-xdist worker(s) (SURFEMB_TEST_WORKERS; -n 0 for one process)"
+fi
+
 set +e
-"$VENV/bin/python" -m pytest "$@"
+"$VENV/bin/python" -m pytest "${xdist[@]}" "$@"
 rc=$?
 set -e
 if [[ $rc == 5 ]]; then

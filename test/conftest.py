@@ -19,6 +19,13 @@ if os.environ.get(_RANGE, "LOCALHOST") != "LOCALHOST":
 os.environ[_RANGE] = "LOCALHOST"
 # 10..99: valid for Fast DDS on Linux; distinct per process so parallel runs do not see each other.
 os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 90 + 10))
+# Under pytest-xdist every worker (gw0, gw1, ...) gets domains of its own: worker N owns the two
+# domains base + 2N and base + 2N + 1 (mod 90, in 10..99), because a test may put a child process
+# on "its domain + 1" (test/surfemb_ros/bag/test_interrupt.py); two workers' graphs never meet.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _WORKER.startswith("gw") and _WORKER[2:].isdigit():
+    _base = int(os.environ["ROS_DOMAIN_ID"]) - 10
+    os.environ["ROS_DOMAIN_ID"] = str((_base + 2 * int(_WORKER[2:])) % 90 + 10)
 # albumentations contacts the internet at import unless told not to (SPEC §8).
 os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
 
@@ -74,9 +81,18 @@ def one_torch_thread_module():
 @pytest.fixture(autouse=True, scope="session")
 def _surfemb_cache(tmp_path_factory):
     """Point ``SURFEMB_CACHE`` (surface samples, keys) at a temporary folder for the session,
-    so tests never write into the user's ``~/.cache/surfemb``; subprocesses inherit it."""
+    so tests never write into the user's ``~/.cache/surfemb``; subprocesses inherit it.
+
+    Under pytest-xdist the folder is the run's (beside the workers' own temporary folders) and
+    shared by all workers, so a sample set one worker made is read by the others (cache files
+    are written atomically, so a worker reads the old or the new file, never half of one)."""
     before = os.environ.get("SURFEMB_CACHE")
-    os.environ["SURFEMB_CACHE"] = str(tmp_path_factory.mktemp("surfemb_cache"))
+    if _WORKER:
+        cache = tmp_path_factory.getbasetemp().parent / "surfemb_cache"
+        cache.mkdir(exist_ok=True)
+    else:
+        cache = tmp_path_factory.mktemp("surfemb_cache")
+    os.environ["SURFEMB_CACHE"] = str(cache)
     yield
     if before is None:
         os.environ.pop("SURFEMB_CACHE", None)

@@ -81,9 +81,11 @@ def test_config_is_validated():
 
 def test_tiny_model_loss_halves_on_one_scene(toy_bop, tmp_path):
     # Overfitting check: one image of one scene (3 instances), fixed crops, tiny model, CPU.
+    # 100 steps; the mean loss of steps 1-5 against that of steps 96-100 (about 5.4 -> 1.9 on
+    # this machine: a ratio of 0.35, well below the 0.5 asserted).
     objects, crops = _crops(toy_bop, n_images=1, fixed=True)
-    cfg = TrainConfig(steps=160, batch_size=3, lr_query=1e-3, lr_key=1e-4, warmup_steps=0,
-                      ckpt_every=10_000, val_every=0, log_every=10, workers=0)
+    cfg = TrainConfig(steps=100, batch_size=3, lr_query=1e-3, lr_key=1e-4, warmup_steps=0,
+                      ckpt_every=10_000, val_every=0, log_every=5, workers=0)
     result = Trainer(_model(objects), objects, crops, None, cfg, tmp_path / "run").run()
     first, last = float(result.history[0]["train_loss"]), float(result.history[-1]["train_loss"])
     assert first > 4.0  # about log(129) + log(2) at the start
