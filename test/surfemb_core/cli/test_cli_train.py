@@ -47,10 +47,9 @@ def test_out_is_a_file(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory) -> Path:
     sys.path.insert(0, str(FIXTURES))
-    from train_bop_fixture import write_toy_bop  # the training tests' tiny BOP folder
+    from train_bop_fixture import shared_toy_bop  # the training tests' tiny BOP folder
 
-    # written in this process: the run below uses no DataLoader workers (no fork after GL)
-    return write_toy_bop(tmp_path_factory.mktemp("toy_cli"), n_scenes=1, n_images=2, size=128)
+    return shared_toy_bop(tmp_path_factory)  # 2 scenes x 2 images, written once per run
 
 
 def test_tiny_run_prints_strict_json_and_writes_config(toy, tmp_path, capsys):

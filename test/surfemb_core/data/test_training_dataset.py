@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import pickle
-import subprocess
 import sys
 from pathlib import Path
 
@@ -32,10 +31,10 @@ FIXTURES = Path(__file__).resolve().parents[1] / "train"
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy_bop_data")
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import train_bop_fixture as f; "
-            "f.write_toy_bop(sys.argv[2], n_scenes=2, n_images=2, size=128)")
-    subprocess.run([sys.executable, "-c", code, str(FIXTURES), str(root)], check=True)
+    sys.path.insert(0, str(FIXTURES))
+    from train_bop_fixture import shared_toy_bop  # the training tests' tiny BOP folder
+
+    root = shared_toy_bop(tmp_path_factory)  # 2 scenes x 2 images, written once per run
     from surfemb_core.objects.model import load_bop_models
 
     splits = open_splits([root], "train_pbr")

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from train_bop_fixture import shared_toy_bop
 
 HERE = Path(__file__).resolve().parent
 
@@ -20,11 +21,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_torchrun_two_cpu_processes_end_with_identical_weights(tmp_path):
-    root = tmp_path / "bop"
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import train_bop_fixture as f; "
-            "f.write_toy_bop(sys.argv[2], n_scenes=1, n_images=2, size=128)")
-    subprocess.run([sys.executable, "-c", code, str(HERE), str(root)], check=True)
+def test_torchrun_two_cpu_processes_end_with_identical_weights(tmp_path, tmp_path_factory):
+    root = shared_toy_bop(tmp_path_factory)  # 2 scenes x 2 images, shared with other tests
     out = tmp_path / "run"
     env = dict(os.environ, GLOO_SOCKET_IFNAME="lo", OMP_NUM_THREADS="1",
                MASTER_ADDR="127.0.0.1")

@@ -5,12 +5,11 @@ from __future__ import annotations
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from train_bop_fixture import shared_toy_bop
 
 from surfemb_core.data.training import (
     CropConfig,
@@ -29,12 +28,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def toy_bop(tmp_path_factory) -> Path:
-    # Written in a subprocess: the test process itself creates no GL context here.
-    root = tmp_path_factory.mktemp("toy_bop")
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import train_bop_fixture as f; "
-            "f.write_toy_bop(sys.argv[2], n_scenes=2, n_images=2, size=128)")
-    subprocess.run([sys.executable, "-c", code, str(HERE), str(root)], check=True)
-    return root
+    # 2 scenes x 2 images, written once per run in a subprocess (no GL context in this process)
+    return shared_toy_bop(tmp_path_factory)
 
 
 def _crops(root: Path, n_images: int | None = None, fixed: bool = False, n_pos: int = 128,

@@ -69,6 +69,32 @@ def write_toy_bop(root: Path, n_scenes: int = 1, n_images: int = 3, size: int = 
     return root
 
 
+def shared_toy_bop(tmp_path_factory) -> Path:
+    """The training tests' toy BOP folder (2 scenes of 2 images, 128 px), written once per test
+    run and shared, read-only, by every test that takes it (under pytest-xdist by all workers:
+    the first to ask writes it under a lock, the others wait for it). It is written in a
+    subprocess, so the test process itself creates no GL context (DataLoader workers fork)."""
+    import fcntl
+    import os
+    import subprocess
+    import sys
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's folder, above every worker's own
+    root, done = base / "toy_bop_2x2_128", base / "toy_bop_2x2_128.done"
+    with open(base / "toy_bop_2x2_128.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.is_file():
+            shutil.rmtree(root, ignore_errors=True)
+            code = ("import sys; sys.path.insert(0, sys.argv[1]); import train_bop_fixture as f; "
+                    "f.write_toy_bop(sys.argv[2], n_scenes=2, n_images=2, size=128)")
+            here = str(Path(__file__).resolve().parent)
+            subprocess.run([sys.executable, "-c", code, here, str(root)], check=True)
+            done.write_text("")
+    return root
+
+
 def _xywh(mask: np.ndarray) -> np.ndarray:
     ys, xs = np.nonzero(mask)
     if xs.size == 0:
