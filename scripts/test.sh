@@ -7,9 +7,9 @@
 #
 # The tests run in SURFEMB_TEST_WORKERS (default 2, at most the CPU count) pytest-xdist worker
 # processes, whole files per worker (--dist loadfile: module fixtures are built once, the tests
-# of one file run in order); worker N uses ROS domains ROS_DOMAIN_ID + 2N and + 2N + 1
-# (test/conftest.py). Your arguments come after these, so `-n 0` runs everything in one process
-# (needed for -s / pdb), and `-p no:xdist` turns the plug-in off.
+# of one file run in order; the longest files first); worker N uses ROS domains
+# ROS_DOMAIN_ID + 2N and + 2N + 1 (test/conftest.py). Your arguments come after these, so `-n 0`
+# runs everything in one process (needed for -s / pdb), and `-p no:xdist` turns the plug-in off.
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -32,7 +32,9 @@ ncpu="$(nproc 2>/dev/null || echo 1)"
 ((workers <= ncpu)) || workers=$ncpu
 xdist=()
 if [[ "$*" != *no:xdist* ]] && "$VENV/bin/python" -c "import xdist" 2>/dev/null; then
-  if ((workers > 1)); then xdist=(-n "$workers" --dist loadfile); else xdist=(-n 0); fi
+  # --no-loadscope-reorder: files in collection order, which test/conftest.py makes longest first
+  if ((workers > 1)); then xdist=(-n "$workers" --dist loadfile --no-loadscope-reorder)
+  else xdist=(-n 0); fi
   echo "[test] $workers pytest-xdist worker(s) (SURFEMB_TEST_WORKERS; -n 0 for one process)"
 fi
 

@@ -98,3 +98,28 @@ def _surfemb_cache(tmp_path_factory):
         os.environ.pop("SURFEMB_CACHE", None)
     else:
         os.environ["SURFEMB_CACHE"] = before
+
+
+# Under pytest-xdist (scripts/test.sh: two workers, whole files per worker, in collection order
+# with --no-loadscope-reorder) the longest files go first, so that the short ones fill in at the
+# end and both workers finish together. Measured on the 2-core machine (wall s, serial, load 2):
+# each about 30-85 s. A stale list only costs balance, never a test.
+_LONGEST_FIRST = (
+    "test/surfemb_core/pose/test_pose_estimator.py",
+    "test/surfemb_ros/bag/test_interrupt.py",
+    "test/surfemb_core/train/test_train_trainer.py",
+    "test/surfemb_ros/test_node.py",
+    "test/surfemb_ros/bag/test_replay.py",
+    "test/surfemb_core/data/test_synth_dataset.py",
+    "test/surfemb_core/train/test_train_distributed.py",
+    "test/surfemb_core/test_demo.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under xdist, move the files of ``_LONGEST_FIRST`` to the front (stable: the order inside
+    every file, and among the other files, is kept). A plain run keeps pytest's order."""
+    if not _WORKER:
+        return
+    rank = {path: i for i, path in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
