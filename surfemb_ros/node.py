@@ -138,7 +138,7 @@ class SurfEmbNode(LifecycleNode):
         warning_counts: warning kind -> how often it happened (also logged, throttled).
         last_result: the last frame's ``FrameResult`` (None before the first).
         last_latency_s: the last frame's latency, last message in -> outputs published.
-        latencies: :class:`FrameTiming` of the last 100,000 served frames.
+        latencies: :class:`FrameTiming` of the last 10,000 served frames (about 1 KB each).
     """
 
     def __init__(
@@ -161,7 +161,7 @@ class SurfEmbNode(LifecycleNode):
         self.last_result = None
         self.last_latency_s: float | None = None
         self.last_overhead: dict[str, float] = {}
-        self.latencies: deque = deque(maxlen=100_000)
+        self.latencies: deque = deque(maxlen=10_000)  # about 1 KB each
         self._last_failures: dict[str, str] = {}
         self._diag_timer = None
         self._names: dict[int, str] = {}
