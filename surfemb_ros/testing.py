@@ -221,6 +221,7 @@ class NodeGraph:
         self.subs = []
         if record is not None:
             outs = [o for o in outs if o[0] in record]
+        self._recorded = {o[0] for o in outs}
         for key, typ, topic in outs:
             q = qout
             if key == "rosout":
@@ -287,11 +288,16 @@ class NodeGraph:
             return [m for _, m in self.received[key]]
 
     def wait_connected(self, timeout: float = 20.0) -> bool:
-        """Wait until the node subscribes to every input and the driver to its outputs."""
+        """Wait until the node subscribes to every input and the node's publishers see the
+        driver's subscriptions to their outputs (the node builds an output only when it has a
+        subscriber, so a frame published before discovery completes would skip it)."""
         def ok():
+            pubs = getattr(self.node, "_pubs", None) or {}
+            if pubs.get("detections") is None:
+                return False
+            watched = [pubs[k] for k in self._recorded if k in pubs and k != "diagnostics"]
             return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
-                    and self.node._pubs.get("detections") is not None
-                    and self.node._pubs["detections"].get_subscription_count() > 0)
+                    and all(p.get_subscription_count() > 0 for p in watched))
         return self.wait_for(ok, timeout)
 
     def publish(self, msgs: FrameMessages | list[tuple[str, object]]) -> float:

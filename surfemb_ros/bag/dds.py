@@ -85,8 +85,14 @@ class DdsBackend:
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         domain = int(os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 90 + 10)))
+        from rclpy.signals import SignalHandlerOptions
+
         self._ctx = rclpy.Context()
-        rclpy.init(context=self._ctx, domain_id=domain)
+        # no rclpy signal handlers: Ctrl-C must reach the replay as KeyboardInterrupt in the main
+        # thread (it closes the output bag and re-raises); rclpy's own handler would shut the
+        # context down under the running replay instead, and the replay could end "normally"
+        rclpy.init(context=self._ctx, domain_id=domain,
+                   signal_handler_options=SignalHandlerOptions.NO)
         topics = self.fs.topics
         cli = ["--ros-args"]
         for role in ("image", "camera_info", "depth", "detections"):
