@@ -36,7 +36,13 @@ class SlowOracle(OracleFactory):
 
 
 def main() -> int:
+    import signal
+
     import torch
+
+    # a launcher may start us with SIGINT ignored (asynchronous jobs of non-interactive shells);
+    # then Python installs no KeyboardInterrupt handler and the test's Ctrl-C would be lost
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     from surfemb_ros.bag.replay import ReplayConfig, replay_bag
 

@@ -91,12 +91,20 @@ def _resume(bag, out, factory, params):
 
 def test_sigint_leaves_a_readable_bag_and_resumes(tiny_scenes, tiny_bag, reference, tmp_path,
                                                   oracle_factory, fast_params):
-    out = tmp_path / "run"
-    proc = _start(tiny_bag, out, tiny_scenes, delay=2.0)
-    _wait_frames(proc, out, 1)
-    proc.send_signal(signal.SIGINT)
-    log = proc.communicate(timeout=120)[0]
-    assert proc.returncode == 130, log[-3000:]
+    for attempt, delay in enumerate((2.0, 6.0)):
+        out = tmp_path / f"run{attempt}"
+        proc = _start(tiny_bag, out, tiny_scenes, delay=delay)
+        _wait_frames(proc, out, 1)
+        proc.send_signal(signal.SIGINT)
+        log = proc.communicate(timeout=120)[0]
+        done = len((out / "results.csv.done").read_text().splitlines())
+        if proc.returncode == 0 and done == 3 and attempt == 0:
+            # measured twice in a loaded two-worker suite: the child ended every frame before
+            # the interrupt took effect, so the premise (Ctrl-C between frames) did not hold;
+            # once more with frames three times slower
+            continue
+        break
+    assert proc.returncode == 130, (done, log[-3000:])
     # a complete rosbag2 bag: metadata.yaml and an MCAP file with its summary
     assert (out / "bag" / "metadata.yaml").is_file()
     counts = _independent_messages(out / "bag")
