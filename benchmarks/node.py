@@ -1,8 +1,9 @@
 """Benchmark of surfemb_node over DDS: latency, node overhead, and a soak run.
 
 Default run: frames with 1 and with 10 detections are published by a driver node to a running
-``surfemb_node`` (same process, one rclpy context, one executor thread as the console script
-uses, loopback DDS), one frame at a time (each waits for its ``~/detections``; the waiting
+``surfemb_node`` (same process, one rclpy context, one executor thread of the kind the
+console script uses: ``--executor events``, rclpy's EventsExecutor, its default, or ``single``;
+loopback DDS), one frame at a time (each waits for its ``~/detections``; the waiting
 thread sleeps on a condition, it does not poll). Per frame (``time.perf_counter``):
 
 * latency = ``~/detections`` received by the driver's callback - start of the driver's
@@ -122,15 +123,16 @@ def _frames(objects, n_dets: int):
     return replace(fr, detections=tuple(out))
 
 
-def _graph(params, outputs: str = "detections"):
+def _graph(params, outputs: str = "detections", executor: str = "events"):
     from surfemb_ros.testing import NodeGraph, OracleFactory
 
-    # one executor thread, as the console script spins (inference has its own thread).
+    # one executor thread of the console script's kind (default: rclpy's EventsExecutor;
+    # inference has its own thread).
     # outputs="detections": a downstream node takes ~/detections only (the node builds the
     # outputs nobody subscribes to only for viewers); "all": every output is subscribed
     # (poses, pose topics, markers, /tf, /diagnostics; the overlay image is not).
     pose_topics = ("mug", "power_drill", "can") if outputs == "all" else ()
-    g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor_threads=1,
+    g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor=executor,
                   record=("detections",) if outputs == "detections" else None,
                   pose_topics=pose_topics)
     assert g.change_state(label="configure").success, "configure failed"
@@ -152,12 +154,13 @@ def _ms(x) -> float:
     return round(1e3 * float(x), 2)
 
 
-def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
+def latency(repeats: int, counts=(1, 10), outputs: str = "detections",
+            executor: str = "events") -> dict:
     """Per detection count: latency, core, overhead and where the overhead goes (see
     ``main``'s docstring of the JSON keys)."""
     from surfemb_ros.testing import frame_messages
 
-    g = _graph(BENCH_PARAMS, outputs)
+    g = _graph(BENCH_PARAMS, outputs, executor)
     out = {}
     try:
         # the process's background CPU while idle (executor time-outs, middleware threads)
@@ -242,10 +245,10 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections") -> dict:
     return out
 
 
-def soak(frames: int, rate: float, warmup: int) -> dict:
+def soak(frames: int, rate: float, warmup: int, executor: str = "events") -> dict:
     from surfemb_ros.testing import frame_messages
 
-    g = _graph(SOAK_PARAMS)
+    g = _graph(SOAK_PARAMS, executor=executor)
     try:
         objects = g.node.pipeline.objects
         base = [frame_messages(_frames(objects, 1), 0) for _ in range(1)]
@@ -302,6 +305,9 @@ def main(argv=None) -> int:
     ap.add_argument("--outputs", choices=("detections", "all", "both"), default="both",
                     help="outputs the driver subscribes to: ~/detections only, all, or both "
                          "runs one after the other")
+    ap.add_argument("--executor", choices=("events", "single"), default="events",
+                    help="the node's executor (the console script's `executor` parameter; "
+                         "default events)")
     ap.add_argument("--soak", action="store_true", help="the soak run instead")
     ap.add_argument("--frames", type=int, default=10_000, help="soak: frames to publish")
     ap.add_argument("--rate", type=float, default=30.0, help="soak: publishing rate, Hz")
@@ -314,15 +320,16 @@ def main(argv=None) -> int:
     load0 = _loadavg()
     t = time.perf_counter()
     if args.soak:
-        res = {"mode": "soak", **soak(args.frames, args.rate, min(args.warmup, args.frames - 1))}
+        res = {"mode": "soak", **soak(args.frames, args.rate, min(args.warmup, args.frames - 1),
+                                         args.executor)}
     else:
         counts = tuple(int(x) for x in args.dets.split(","))
         res = {"mode": "latency"}
         if args.outputs in ("detections", "both"):
-            res["detections"] = latency(args.repeats, counts, "detections")
+            res["detections"] = latency(args.repeats, counts, "detections", args.executor)
         if args.outputs in ("all", "both"):
-            res["all_outputs"] = latency(args.repeats, counts, "all")
-    res.update({"device": "cpu", "torch_threads": 1, "wall_s_total": round(
+            res["all_outputs"] = latency(args.repeats, counts, "all", args.executor)
+    res.update({"device": "cpu", "torch_threads": 1, "executor": args.executor, "wall_s_total": round(
         time.perf_counter() - t, 1), "loadavg_start": load0, "loadavg_end": _loadavg(),
         "cpu_count": os.cpu_count()})
     line = json.dumps(res)

@@ -6,6 +6,7 @@
 /**/surfemb_node:
   ros__parameters:
     autostart: true              # configure + activate at start-up (no lifecycle manager needed)
+    executor: events             # rclpy EventsExecutor (C++); "single": SingleThreadedExecutor
     objects_file: ""             # "" = config/objects_demo.yaml (the embedded demo objects)
     checkpoint: ""               # "" = surfemb_core/assets/checkpoints/demo_small.pt
     device: cpu

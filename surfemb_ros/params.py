@@ -108,6 +108,10 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "the authors used about 75,000)", (100, 1_000_000), read_only=True),
     ParamSpec("cache_dir", "", "surface-sample cache folder; empty: $SURFEMB_CACHE or "
               "~/.cache/surfemb", read_only=True),
+    ParamSpec("executor", "events", "executor of the console script: events (rclpy's "
+              "EventsExecutor, C++; its waiting does not hold the GIL, so the inference thread "
+              "runs undisturbed) or single (rclpy's SingleThreadedExecutor); read at start-up",
+              read_only=True),
     ParamSpec("autostart", False, "configure and activate at start-up (plain, non-lifecycle "
               "use)", read_only=True),
     ParamSpec("seed", 0, "seed of the per-frame generators: frame (stamp sec, nanosec) gets "

@@ -7,7 +7,8 @@ environment; callers set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` first):
   oracle pipeline of ``surfemb_core.pipeline``);
 * a driver node that publishes ``image``, ``camera_info``, ``detections`` and ``depth`` and
   subscribes to the node's outputs, ``/diagnostics``, ``/tf`` and ``/rosout``;
-* a multi-threaded executor spinning both in a background thread (:func:`spin_guarded`).
+* an executor spinning both in a background thread (:func:`spin_guarded`): multi-threaded by
+  default, or the console script's (``executor="events"``).
 
 :class:`FrameMessages` renders frames of known objects at known poses with the core's renderer
 and turns them into the four input messages.
@@ -134,8 +135,10 @@ class NodeGraph:
         parameters: parameter overrides of the node (name -> value).
         node_name: the node's name.
         input_reliable: publish the inputs with reliable QoS (else best effort).
-        executor_threads: threads of the executor (1: a single-threaded executor, as the
-            console script uses).
+        executor: ``"multi"`` (default: a ``MultiThreadedExecutor`` of ``executor_threads``
+            threads), or an executor of the console script (``"events"``, its default, or
+            ``"single"``; :func:`surfemb_ros.node.make_executor`).
+        executor_threads: threads of the multi-threaded executor.
         record: the outputs to subscribe to (default: all; a benchmark may take only
             ``("detections",)``, as a typical downstream node does).
 
@@ -148,7 +151,8 @@ class NodeGraph:
     def __init__(self, pipeline_factory: Callable, parameters: Mapping | None = None,
                  node_name: str = "surfemb_node", input_reliable: bool = True,
                  pose_topics: tuple[str, ...] = (), namespace: str = "",
-                 executor_threads: int = 3, record: tuple[str, ...] | None = None):
+                 executor_threads: int = 3, record: tuple[str, ...] | None = None,
+                 executor: str = "multi"):
         check_environment()
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
@@ -170,13 +174,13 @@ class NodeGraph:
         self._arrived = threading.Condition(self._lock)  # notified on every received output
         self.last_publish_s: float = 0.0  # seconds the last publish() call took
         self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics, record)
-        if executor_threads > 1:
+        if executor == "multi":
             self.executor = MultiThreadedExecutor(num_threads=executor_threads,
                                                   context=self.context)
         else:
-            from rclpy.executors import SingleThreadedExecutor
+            from surfemb_ros.node import make_executor
 
-            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor = make_executor(executor, self.context, self.node.get_logger())
         self.executor.add_node(self.node)
         self.executor.add_node(self.driver)
         self._stop = False

@@ -87,8 +87,10 @@ def _params(**over) -> PipelineParams:
 
 @pytest.fixture(scope="module")
 def graph(oracle):
-    """An active node (namespace /t) with a driver; shared by the tests that do not reconfigure."""
-    g = NodeGraph(oracle, FAST_PARAMS, namespace="/t", pose_topics=("mug", "can"))
+    """An active node (namespace /t) with a driver; shared by the tests that do not reconfigure.
+    Spun by the console script's default executor (rclpy's EventsExecutor)."""
+    g = NodeGraph(oracle, FAST_PARAMS, namespace="/t", pose_topics=("mug", "can"),
+                  executor="events")
     try:
         assert g.change_state(label="configure").success
         assert g.change_state(label="activate").success
@@ -363,6 +365,24 @@ def test_every_bad_input_warns_and_the_node_keeps_answering(graph, frame):
         sec += 2
 
 
+def test_the_executor_parameter(graph):
+    """The console script's executor: events by default, an unknown kind refused by name."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from surfemb_core.errors import ConfigError
+    from surfemb_ros.node import make_executor
+
+    assert graph.node.get_parameter("executor").value == "events"
+    assert type(graph.executor).__name__ == "EventsExecutor"
+    ex = make_executor("single", graph.context)
+    try:
+        assert isinstance(ex, SingleThreadedExecutor)
+    finally:
+        ex.shutdown()
+    with pytest.raises(ConfigError, match="executor: 'multi' is not one of events, single"):
+        make_executor("multi", graph.context)
+
+
 def test_parameter_ranges_and_core_validation(graph):
     res = graph.set_parameters({"estimator.gamma": 1000.0})
     assert res is not None and not res[0].successful
@@ -382,10 +402,12 @@ def test_parameter_ranges_and_core_validation(graph):
     graph.node._apply_pending()
 
 
-def test_lifecycle_through_the_services_including_illegal_transitions(oracle, frame):
+@pytest.mark.parametrize("executor", ["events", "multi"])
+def test_lifecycle_through_the_services_including_illegal_transitions(oracle, frame, executor):
+    """Under the console script's executor (events) and a multi-threaded one."""
     from lifecycle_msgs.msg import Transition
 
-    with NodeGraph(oracle, FAST_PARAMS, namespace="/lc") as g:
+    with NodeGraph(oracle, FAST_PARAMS, namespace=f"/lc_{executor}", executor=executor) as g:
         assert g.get_state() == "unconfigured"
         # illegal by id (activate from unconfigured): refused, the executor keeps serving
         r = g.change_state(Transition.TRANSITION_ACTIVATE)
