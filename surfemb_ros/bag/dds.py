@@ -10,7 +10,9 @@ Three nodes in one ``rclpy.Context`` (domain ``ROS_DOMAIN_ID``, discovery
 * ``surfemb_bag_recorder`` subscribes to every topic the node publishes (with the node's QoS)
   and files each message under its header stamp.
 
-A MultiThreadedExecutor spins the three in a background thread. In ``dds`` mode the frame's
+One executor spins the three in a background thread: the kind of the node's ``executor``
+parameter (rclpy's EventsExecutor by default, as the console script), so the replay measures
+the node as it runs. In ``dds`` mode the frame's
 depth, camera info and detections are published first and the image last, each after the
 node has counted the previous one, so the node's synchroniser always sees the whole frame;
 then the player waits for the node's ``~/detections`` with the frame's stamp (or for the node
@@ -76,12 +78,11 @@ class DdsBackend:
     # ------------------------------------------------------------------ graph
     def start(self) -> None:
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.lifecycle import TransitionCallbackReturn
         from rclpy.parameter import Parameter
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-        from surfemb_ros.node import SurfEmbNode
+        from surfemb_ros.node import SurfEmbNode, make_executor
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         domain = int(os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 90 + 10)))
@@ -134,7 +135,8 @@ class DdsBackend:
                 self._on_output(topic, msg)
 
             self._subs.append(recorder.create_subscription(cls, name, cb, qos))
-        self._executor = MultiThreadedExecutor(num_threads=4, context=self._ctx)
+        self._executor = make_executor(node.get_parameter("executor").value, self._ctx,
+                                       node.get_logger())
         for n in self._nodes:
             self._executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, name="replay_spin", daemon=True)
