@@ -34,39 +34,78 @@ about the *camera* axes, ``R = exp([r]_x) R_hat`` (the fixed-axis order of ROS'
 ``PoseWithCovariance``; the ROS edge converts mm to m). Method ``"hessian"`` (default): the
 Laplace approximation of the refinement likelihood plus a model-error term (below),
 
-    Sigma = (-d^2 L / d theta^2)^-1 at the final pose,  L = n_eff * mean_i log p(c_i | q(pi(c_i))),
+    Sigma = I^-1 at the final pose,  L = n_eff * mean_i log p(c_i | q(pi(c_i))),
 
-with the refinement objective of :mod:`surfemb_core.pose.refine` (the samples visible at the
-final pose, queries and softmax denominators sampled bilinearly), ``theta`` its six
-parameters (rotation scaled by the object radius, so all six are mm), the Hessian by central
-differences of the analytic gradient with a step of ``step_px`` pixels (``step_px * z / f`` mm;
-the objective is piecewise bilinear, so this is the curvature smoothed over about a pixel),
-and ``n_eff`` the number of distinct crop pixels the visible samples project to (each pixel's
-query counted as one observation; the samples are denser than the pixels). The information
-matrix is symmetrised and eigendecomposed; the Laplace covariance has eigenvalues
-``1 / lambda`` (``lambda <= 0``, a flat or saddle direction, gives ``cap^2``). A model-error
-term is added, ``Sigma_theta += model_std_px^2 Q^-1`` with ``Q = mean_i M_i^T M_i`` and
-``M_i`` (2, 6) the Jacobian of visible sample i's projection (pixels per mm of ``theta``): the
-covariance of an error that moves the visible surface by ``model_std_px`` pixels RMS in every
-pose direction (default 0.5 px; 0 gives the plain Laplace approximation). Its eigenvalues are
-clipped to ``[floor^2, cap^2]``, ``floor = min_std_px * z / f`` mm and
-``cap = max_std_diameters * d`` mm in ``theta`` space (rotation: ``cap / radius`` rad, 2 rad
-at the default of one diameter), and it is mapped to the output order by the exact
-linearisation of the refinement's parametrisation. Method
+with ``I`` the information ``-d^2 L / d theta^2`` (in its unreliable directions the calibrated
+empirical Fisher, below), the refinement objective of :mod:`surfemb_core.pose.refine` (the
+samples visible at the final pose, queries and softmax denominators sampled bilinearly),
+``theta`` its six parameters (rotation scaled by the object radius, so all six are mm), the
+Hessian by central differences of the analytic gradient with a step of ``step_px`` pixels
+(``step_px * z / f`` mm; the objective is piecewise bilinear, so this is the curvature
+smoothed over about a pixel), and ``n_eff`` the number of distinct crop pixels the visible
+samples project to (each pixel's query counted as one observation; the samples are denser
+than the pixels).
+
+The Hessian's information ``I_H`` is symmetrised and eigendecomposed, ``I_H = sum_k lambda_k
+v_k v_k^T``. Where it is not informative, the *empirical Fisher* (outer product of gradients)
+``F = n_eff * mean_i g_i g_i^T`` of the per-sample log-likelihood gradients ``g_i`` stands
+in: it is positive semi-definite by construction and, for a correct model at the true pose,
+equal to ``I_H`` in expectation. Here it is not (the pixels are neither independent nor
+drawn from the model's distributions): ``lambda_k / v_k^T F v_k`` was measured at 0.007 to
+0.1 on the sharp and 0.015 to 0.43 on the blurred oracle's crops of the pipeline test, and
+about 2 for queries blurred by 2 px. So it is calibrated on the crop itself,
+``s = median_k lambda_k / v_k^T F v_k`` over the directions where both are positive (1 when
+none is): the Fisher's shape at the Hessian's scale. A direction is kept when
+``lambda_k > min_curvature_ratio * s * v_k^T F v_k`` (default 0.1; every ``lambda_k <= 0``
+fails it); the others, ``N = [v_k ...]``, take ``s N N^T F N N^T`` (:func:`combined_information`;
+``PoseCovariance.n_fallback`` counts them, ``.hessian`` keeps ``I_H``, ``.information`` is
+the combination). The Laplace covariance is ``inflation`` times the inverse of that
+information (a direction with no information left, the Fisher zero there too, gets
+``cap^2``).
+
+Why the fallback: with a sharp oracle and a sparse surface sampling (1,500 samples, as in the
+pipeline tests) the likelihood is rugged at the sample spacing and its finite-difference
+Hessian is indefinite in its weakest direction. On the pipeline test
+(``test_pipeline.py::test_covariance_is_larger_for_a_blurred_oracle``, 3 objects x sharp and
+blurred oracle, 64 px crops) it had a negative eigenvalue in 6 of 6 instances at the refined
+pose, 4 of 6 at the true pose, 4 of 6 after re-optimising the plain objective to convergence
+(BFGS, gtol 1e-6), and in 27 of 30 (instance, ``step_px`` 0.25 to 4) pairs; on the core mug
+crops at the true pose in 3 of 8 with 1,500 samples and 0 of 8 with 10,000. (The refined pose
+is not the plain objective's optimum either, since the refinement maximises the robust
+objective, ``refine_outlier``, over the samples visible where it started, within
+``refine_max_iter``; but neither more iterations nor another step removes the negative
+directions.) Those directions used to get the cap, 1-2 of the 6 in every pipeline-test
+instance; now none is clipped there.
+
+A model-error term is added, ``Sigma_theta += model_std_px^2 Q^-1`` with
+``Q = mean_i M_i^T M_i`` and ``M_i`` (2, 6) the Jacobian of visible sample i's projection
+(pixels per mm of ``theta``): the covariance of an error that moves the visible surface by
+``model_std_px`` pixels RMS in every pose direction (default 0.5 px; 0 gives the plain Laplace
+approximation). Its eigenvalues are clipped to ``[floor^2, cap^2]``,
+``floor = min_std_px * z / f`` mm and ``cap = max_std_diameters * d`` mm in ``theta`` space
+(rotation: ``cap / radius`` rad, 2 rad at the default of one diameter), and it is mapped to
+the output order by the exact linearisation of the refinement's parametrisation. Method
 ``"spread"`` (also the fallback when fewer than ``min_points`` samples are visible or the
-Hessian is not finite): the second moment of the ``spread_top`` best scored hypotheses'
-offsets from the final pose, ``(t_i - t_hat, log(R_i R_hat^T))``, with the same floor and cap
-(the cap alone when there are fewer than two). The result is always finite, symmetric and
-positive definite.
+Hessian or the Fisher is not finite): the second moment of the ``spread_top`` best scored
+hypotheses' offsets from the final pose, ``(t_i - t_hat, log(R_i R_hat^T))``, with the same
+floor and cap (the cap alone when there are fewer than two). The result is always finite,
+symmetric and positive definite.
 
 Weak points (see docs/python_api.md for the measurements): the pixels are treated as
 independent observations and the curvature is local, so the Laplace part alone is optimistic
 (on oracle crops with a correct pose the median ``e^T Sigma^-1 e`` was 47 to 7,400 against
 5.35 for a calibrated 6-D Gaussian; the model-error term brings it to 0.4 to 13); a pose stuck
 in a local optimum of the refinement looks as certain as a converged one (those errors are
-what the alternatives show). ``inflation`` scales the Laplace part. The visible set is fixed at
-the final pose; after an RGB-D depth adjustment the depth is set by the sensor, which the RGB
-likelihood ignores.
+what the alternatives show). The fallback directions carry the Fisher's shape at the Hessian's
+median scale, an estimate of the curvature, not a measurement of it. Off the optimum the
+Laplace approximation has no footing: at poses 1-2 px from the truth on sharp core oracle
+crops (mug, 64 and 96 px) the Hessian's lowest eigenvalue went down to -80, and in 14 of 27
+such cases with a fallback some diagonal entry of the sharp covariance exceeded the blurred
+one's. With the default 0.5 px model-error term the published covariance of small crops is
+mostly that term (64 px pipeline crops: 5 to 1,000 x the Laplace part), so it changes little
+with the sharpness of the distributions. ``inflation`` scales the Laplace part. The visible
+set is fixed at the final pose; after an RGB-D depth adjustment the depth is set by the
+sensor, which the RGB likelihood ignores.
 """
 
 from __future__ import annotations
@@ -93,6 +132,7 @@ from surfemb_core.pose.types import CropObservation, ObjectSurface, PoseEstimate
 __all__ = [
     "PoseAlternative",
     "PoseCovariance",
+    "combined_information",
     "distinct_hypotheses",
     "estimate_pose_covariance",
     "pose_covariance",
@@ -298,9 +338,18 @@ class PoseCovariance:
             (spread).
         n_eff: observations the total log-likelihood counts (distinct pixels; hessian only).
         n_clipped: eigenvalues moved to the floor or the cap.
-        information: (6, 6) float64 symmetrised ``-d^2 L / d theta^2`` in the refinement's
-            parameters (rotation scaled by the radius, all mm), or None for ``"spread"``.
+        information: (6, 6) float64 information matrix the Laplace part inverts, in the
+            refinement's parameters (rotation scaled by the radius, all mm): the symmetrised
+            ``-d^2 L / d theta^2`` with its fallback directions replaced by the calibrated
+            empirical Fisher (module docstring); None for ``"spread"``.
         reason: why the fallback was used, else None.
+        n_fallback: eigen-directions of the Hessian whose information came from the
+            calibrated empirical Fisher (curvature not positive, or below
+            ``min_curvature_ratio`` of the Fisher's); 0 for ``"spread"``.
+        fisher_scale: the calibration ``s`` of the Fisher (median over the Hessian's
+            positive directions of ``lambda_k / (v_k^T F v_k)``), None for ``"spread"``.
+        hessian: (6, 6) float64 the symmetrised ``-d^2 L / d theta^2`` itself (before the
+            fallback), None for ``"spread"``.
     """
 
     covariance: np.ndarray
@@ -310,6 +359,9 @@ class PoseCovariance:
     n_clipped: int
     information: np.ndarray | None = None
     reason: str | None = None
+    n_fallback: int = 0
+    fisher_scale: float | None = None
+    hessian: np.ndarray | None = None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -450,6 +502,41 @@ def _hessian(prob: RefineProblem, step: float) -> np.ndarray:
     return 0.5 * (H + H.T)
 
 
+def _empirical_fisher(prob: RefineProblem) -> np.ndarray:
+    """``mean_i g_i g_i^T`` of the per-sample log-likelihood gradients at theta = 0: (6, 6)."""
+    F = prob.fisher()
+    return 0.5 * (F + F.T)
+
+
+def combined_information(
+    hessian: np.ndarray, fisher: np.ndarray, min_ratio: float
+) -> tuple[np.ndarray, int, float]:
+    """The Hessian's information where it is reliable, the calibrated Fisher elsewhere.
+
+    Args:
+        hessian: (6, 6) symmetric ``-d^2 L / d theta^2`` (finite differences).
+        fisher: (6, 6) symmetric positive semi-definite empirical Fisher (same scale: the
+            total over ``n_eff`` observations).
+        min_ratio: a Hessian eigen-direction ``v_k`` (eigenvalue ``lambda_k``) is kept when
+            ``lambda_k > min_ratio * s * v_k^T F v_k``; the others (every ``lambda_k <= 0``
+            among them) take the Fisher restricted to their subspace, times ``s``.
+
+    ``s`` is the median of ``lambda_k / v_k^T F v_k`` over the directions with both positive
+    (the crop's own Hessian-to-Fisher ratio), 1 when there is none.
+
+    Returns:
+        (information (6, 6) symmetric positive semi-definite, directions replaced, ``s``).
+    """
+    lam, V = np.linalg.eigh(0.5 * (hessian + hessian.T))
+    f = np.einsum("ik,ij,jk->k", V, fisher, V)
+    pos = (lam > 0) & (f > 0)
+    s = float(np.median(lam[pos] / f[pos])) if pos.any() else 1.0
+    keep = lam > min_ratio * s * np.maximum(f, 0.0)
+    Vk, N = V[:, keep], V[:, ~keep]
+    info = (Vk * lam[keep]) @ Vk.T + s * (N @ (N.T @ fisher @ N) @ N.T)
+    return 0.5 * (info + info.T), int(np.sum(~keep)), s
+
+
 def _spread(
     estimate: PoseEstimate, top: int, J: np.ndarray, floor: float, cap: float
 ) -> tuple[np.ndarray, int, int]:
@@ -484,6 +571,7 @@ def estimate_pose_covariance(
     spread_top: int = 20,
     inflation: float = 1.0,
     model_std_px: float = 0.5,
+    min_curvature_ratio: float = 0.1,
 ) -> PoseCovariance:
     """Covariance of the estimate's final pose (method and formulas: module docstring).
 
@@ -505,6 +593,9 @@ def estimate_pose_covariance(
             surface by that many pixels RMS in every pose direction (>= 0; 0: the plain
             Laplace approximation; default 0.5 px, the precision the refinement is meant to
             reach: median MSPD <= 1 px on sharp oracle crops, issue 11).
+        min_curvature_ratio: a Hessian eigen-direction whose curvature is not above this
+            fraction of the calibrated empirical Fisher's along it takes the Fisher's
+            (:func:`combined_information`; >= 0; 0: only directions with ``lambda <= 0``).
 
     Returns:
         A ``PoseCovariance``; ``covariance`` is (6, 6) float64, finite, symmetric, positive
@@ -524,6 +615,9 @@ def estimate_pose_covariance(
     if not (isinstance(model_std_px, (int, float)) and math.isfinite(model_std_px)
             and model_std_px >= 0):  # fmt: skip
         raise ConfigError(f"model_std_px must be a number >= 0, got {model_std_px!r}")
+    mcr = min_curvature_ratio
+    if not (isinstance(mcr, (int, float)) and math.isfinite(mcr) and mcr >= 0):
+        raise ConfigError(f"min_curvature_ratio must be a number >= 0, got {mcr!r}")
     if estimate.pose is None:
         raise ShapeError(f"the estimate has no pose ({estimate.failure}); no covariance")
     pose = estimate.pose
@@ -547,10 +641,12 @@ def estimate_pose_covariance(
             prob, n_eff = built
             J = theta_jacobian(pose.t_cam_obj, prob.centroid.cpu().numpy(), radius)
             H = _hessian(prob, step_px * px_mm)
-            if not np.all(np.isfinite(H)):
-                reason = "non-finite Hessian"
+            F = _empirical_fisher(prob)
+            if not (np.all(np.isfinite(H)) and np.all(np.isfinite(F))):
+                reason = "non-finite Hessian or Fisher"
             else:
-                info = n_eff * H
+                hess = n_eff * H
+                info, n_fb, s_f = combined_information(hess, n_eff * F, min_curvature_ratio)
                 lam, V = np.linalg.eigh(info)
                 c = np.where(lam > 0, inflation / np.where(lam > 0, lam, 1.0), np.inf)
                 n_flat = int(np.sum(c > cap**2))
@@ -563,7 +659,7 @@ def estimate_pose_covariance(
                 out = J @ cov_theta @ J.T
                 return PoseCovariance(
                     0.5 * (out + out.T), "hessian", int(prob.y.shape[0]), n_eff,
-                    max(n_cl, n_flat), info,
+                    max(n_cl, n_flat), info, None, n_fb, s_f, hess,
                 )  # fmt: skip
     centroid = pose.t_cam_obj + pose.R_cam_obj @ _as_np(surface.points).mean(axis=0)
     J = theta_jacobian(pose.t_cam_obj, centroid, radius)

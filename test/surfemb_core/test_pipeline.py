@@ -221,28 +221,54 @@ def test_load_pipeline_with_the_embedded_checkpoint(tmp_path, frame):
     assert r.estimate is not None  # a pose or the estimator's reason; no exception
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "measured 19:25 UTC (current estimator): at the refined pose of rendered pipeline crops the "
-    "Laplace covariance has 1-3 of its 6 directions clipped at the 1-diameter cap even for the "
-    "SHARP oracle (poses within 0.02-0.07 d), at 64, 96 and 128 px, 1,500 or 5,000 surface "
-    "samples, oracle noise 0.05 or 0, CHEAP or the default EstimatorConfig; the traces are then "
-    "set by the cap and the blurred one (query scale 5 or 10) is smaller in 1-3 of the 6 "
-    "comparisons per setting. The property holds at a fixed pose with nothing clipped: "
-    "test_pose_uncertainty.py::test_covariance_is_larger_for_a_blurred_oracle"))
-def test_covariance_is_larger_for_a_blurred_oracle(frame):
+def test_covariance_is_larger_for_a_blurred_oracle(frame, monkeypatch):
     """End to end through the pipeline: flatter correspondence distributions (a blurred
     oracle: queries 4x smaller, so each pixel's distribution over the surface is wider) give
-    a larger pose covariance for every instance."""
+    a larger likelihood covariance for every instance, with no direction at the cap.
+
+    The published covariance is the Laplace part plus the model-error term (0.5 px of image
+    motion), which on these 64 px crops is 5-1000x the Laplace part and about the same for
+    both oracles; so the published one is checked to be the default of
+    ``estimate_pose_covariance`` on the pipeline's own crop and refined estimate (captured from
+    its call) and far below the cap, and the Laplace part (``model_std_px=0``) of the same
+    inputs is compared. Measured 2026-12-18: with the Laplace eigenvalues ``lambda <= 0`` at
+    the cap (before the Fisher fallback), 1-2 of 6 directions at the cap in every instance
+    (sharp 1, 2, 1; blurred 1, 1, 2); now none clipped, those 1-2 directions from the
+    calibrated Fisher, Laplace trace ratios blurred / sharp 3.6, 8.4, 18.9 (translation) and
+    9.8, 4.5, 10.2 (rotation)."""
+    from surfemb_core.pose import uncertainty
+
+    calls = []
+    inner = uncertainty.pose_covariance
+
+    def spy(obs, surface, estimate, config=None, **kwargs):
+        calls.append((obs, surface, estimate, config, kwargs))
+        return inner(obs, surface, estimate, config, **kwargs)
+
+    monkeypatch.setattr(uncertainty, "pose_covariance", spy)
     cfg = PipelineConfig(crop_res=64, top_k=0, covariance=True)
     params = PipelineParams(pipeline=cfg, estimator=CHEAP)
     kw = dict(truth=TRUTH, n_surface_samples=1500, n_render_points=15000)
-    sharp = oracle_pipeline(params, query_scale=20.0, **kw).process(frame, (0,))
-    blurred = oracle_pipeline(params, query_scale=5.0, **kw).process(frame, (0,))
-    for s, b in zip(sharp.instances, blurred.instances):
-        assert s.ok and b.ok
-        assert np.trace(b.covariance[:3, :3]) > 2 * np.trace(s.covariance[:3, :3])
-        assert np.trace(b.covariance[3:, 3:]) > 2 * np.trace(s.covariance[3:, 3:])
+    runs = []
+    for qs in (20.0, 5.0):  # sharp, blurred
+        res = oracle_pipeline(params, query_scale=qs, **kw).process(frame, (0,))
+        assert len(calls) == len(res.instances) == 3
+        laplace = []
+        for r, (obs, surface, est, config, kwargs) in zip(res.instances, calls):
+            assert r.ok and est is r.estimate and not kwargs
+            full = uncertainty.estimate_pose_covariance(obs, surface, est, config)
+            np.testing.assert_array_equal(r.covariance, full.covariance)
+            assert full.method == "hessian" and full.n_clipped == 0
+            assert np.linalg.eigvalsh(r.covariance).min() > 0
+            assert np.linalg.eigvalsh(r.covariance[:3, :3]).max() < (0.3 * surface.diameter) ** 2
+            lap = uncertainty.estimate_pose_covariance(obs, surface, est, config, model_std_px=0.0)
+            assert lap.n_clipped == 0
+            laplace.append(lap.covariance)
+        runs.append(laplace)
+        calls.clear()
+    for s, b in zip(*runs):
+        assert np.trace(b[:3, :3]) > 2 * np.trace(s[:3, :3])
+        assert np.trace(b[3:, 3:]) > 2 * np.trace(s[3:, 3:])
 
 
 def _warm_cold(pipe):

@@ -32,6 +32,7 @@ from surfemb_core.pose.synthetic import (
 )
 from surfemb_core.pose.uncertainty import (
     build_likelihood,
+    combined_information,
     distinct_hypotheses,
     estimate_pose_covariance,
     pose_covariance,
@@ -138,6 +139,74 @@ def test_covariance_is_larger_for_a_blurred_oracle(mug):
     cov_s = pose_covariance(c.obs, mug.surface, est)
     cov_b = pose_covariance(_blurred(c.obs, 2.0), mug.surface, est)
     assert np.linalg.eigvalsh(cov_b - cov_s).min() > -1e-9 * np.abs(cov_s).max()
+    assert np.trace(cov_b[:3, :3]) > np.trace(cov_s[:3, :3])
+    assert np.trace(cov_b[3:, 3:]) > np.trace(cov_s[3:, 3:])
+
+
+def test_combined_information_replaces_the_non_positive_directions():
+    """The Hessian's eigen-directions with a curvature below ``min_ratio`` of the calibrated
+    Fisher's take the Fisher restricted to their subspace, scaled by the crop's own median
+    Hessian-to-Fisher ratio; the others keep the Hessian's curvature."""
+    V = Rotation.from_euler("xyz", [0.3, -0.5, 0.9]).as_matrix()
+    V = np.block([[V, np.zeros((3, 3))], [np.zeros((3, 3)), V.T]])  # an orthonormal basis
+    lam = np.array([-2.0, 0.001, 3.0, 5.0, 8.0, 20.0])
+    H = (V * lam) @ V.T
+    F = 100.0 * np.eye(6) + 10.0 * np.outer(V[:, 0], V[:, 1] + V[:, 0])
+    F = 0.5 * (F + F.T)
+    info, n_fb, s = combined_information(H, F, 0.1)
+    f = np.einsum("ik,ij,jk->k", V, F, V)
+    ratios = lam[1:] / f[1:]
+    assert s == pytest.approx(np.median(ratios))
+    assert n_fb == 2  # the negative one and the one at 0.001 (below 0.1 x s x v^T F v)
+    np.testing.assert_allclose(V[:, 2:].T @ info @ V[:, 2:], np.diag(lam[2:]), atol=1e-9)
+    N = V[:, :2]
+    np.testing.assert_allclose(N.T @ info @ N, s * (N.T @ F @ N), rtol=1e-9)
+    np.testing.assert_allclose(V[:, 2:].T @ info @ N, 0.0, atol=1e-9)
+    assert np.linalg.eigvalsh(info).min() > 0
+    # min_ratio 0: only the non-positive direction falls back
+    assert combined_information(H, F, 0.0)[1] == 1
+    # a positive definite Hessian is kept as it is
+    Hp = (V * np.abs(lam)) @ V.T
+    info_p, n_p, _ = combined_information(Hp, F, 0.0)
+    assert n_p == 0
+    np.testing.assert_allclose(info_p, Hp, atol=1e-9)
+
+
+def test_covariance_where_the_hessian_is_not_positive_uses_the_fisher(objects, mug):
+    """Sparse keys (1,500 samples on the mug, the density of the pipeline tests) under a sharp
+    oracle: the softmax denominators ripple at the sample spacing and the finite-difference
+    Hessian at the TRUE pose has a negative eigenvalue (measured -5.9 on this crop). Its
+    direction takes the calibrated empirical Fisher: nothing at the cap, and the blurred
+    oracle (whose Hessian is positive there) is still less certain in every coordinate.
+    Without the fallback this direction gets the 1-diameter cap and the sharp covariance is
+    the larger one (measured with the fallback disabled: n_clipped 1, largest translation
+    variance 4.3e3 mm^2 against 6.9 mm^2 for the blurred oracle)."""
+    ss = even_surface_samples(objects[1], 1_500)
+    sparse = oracle_surface(ss.points, ss.normals, objects[1].diameter, mug.key_fn,
+                            objects[1].normalize)  # fmt: skip
+    c = mug.crop(np.random.default_rng(0), res=96, band=0.0)
+    est = _estimate_at(c.pose)
+    sharp = estimate_pose_covariance(c.obs, sparse, est, model_std_px=0.0)
+    blurred = estimate_pose_covariance(_blurred(c.obs, 2.0), sparse, est, model_std_px=0.0)
+    lam, V = np.linalg.eigh(sharp.hessian)
+    assert lam[0] < 0  # the case this test is about
+    assert sharp.method == blurred.method == "hessian"
+    assert sharp.n_fallback >= 1 and sharp.fisher_scale > 0
+    assert sharp.n_clipped == blurred.n_clipped == 0
+    for cov in (sharp.covariance, blurred.covariance):
+        _assert_valid_covariance(cov)
+    # the negative direction now carries information, more for the sharp oracle
+    v = V[:, 0]
+    assert v @ sharp.information @ v > 0
+    assert v @ blurred.information @ v < v @ sharp.information @ v
+    d = objects[1].diameter
+    assert np.linalg.eigvalsh(sharp.covariance[:3, :3]).max() < (0.02 * d) ** 2
+    assert np.all(np.diag(blurred.covariance) > 1.2 * np.diag(sharp.covariance))
+    assert np.linalg.slogdet(blurred.covariance)[1] > np.linalg.slogdet(sharp.covariance)[1] + 3
+    # with the default model-error term
+    cov_s = pose_covariance(c.obs, sparse, est)
+    cov_b = pose_covariance(_blurred(c.obs, 2.0), sparse, est)
+    assert np.linalg.eigvalsh(cov_b - cov_s).min() > -1e-6 * np.abs(cov_s).max()
     assert np.trace(cov_b[:3, :3]) > np.trace(cov_s[:3, :3])
     assert np.trace(cov_b[3:, 3:]) > np.trace(cov_s[3:, 3:])
 
@@ -267,6 +336,8 @@ def test_covariance_always_finite_symmetric_positive_definite(mug):
         pose_covariance(c.obs, mug.surface, res, min_std_px=0.0)
     with pytest.raises(ConfigError):
         pose_covariance(c.obs, mug.surface, res, model_std_px=-1.0)
+    with pytest.raises(ConfigError):
+        pose_covariance(c.obs, mug.surface, res, min_curvature_ratio=-0.1)
 
 
 # ------------------------------------------------------------------ distinct hypotheses
