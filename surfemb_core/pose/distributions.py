@@ -38,6 +38,26 @@ def augment_keys(keys: torch.Tensor) -> torch.Tensor:
 
 REF_STRIDE = 16  # every REF_STRIDE-th key gives each pixel's reference logit
 
+# Sharpening exponents whose power of y = exp(x) is taken with square roots and products
+# (``sqrt`` costs about half of ``exp`` in torch's vectorised CPU kernels), rather than a
+# second ``exp(gamma x)``. Only those with ``gamma x`` above -88 at ``EXP_FLOOR``: a result
+# below float32's normal range would take the slow path of denormal arithmetic.
+_ROOT_GAMMAS = (0.5, 1.0, 1.5)
+
+
+def _root_power(y: torch.Tensor, gamma: float, out: torch.Tensor) -> torch.Tensor:
+    """``y ** gamma`` for ``gamma`` in ``_ROOT_GAMMAS`` (relative error about 2e-6 in float32).
+
+    Args:
+        y: (n, m) positive values, ``exp(x)`` with ``x >= EXP_FLOOR``.
+        gamma: 0.5, 1 or 1.5.
+        out: (n, m) buffer for the result.
+    """
+    if gamma == 1.0:
+        return out.copy_(y)
+    r = torch.sqrt(y, out=out)
+    return r.mul_(y) if gamma == 1.5 else r
+
 
 def _normalisers_exact(
     q_aug: torch.Tensor, kT: torch.Tensor, gamma: float | None, chunk_keys: int
@@ -111,12 +131,19 @@ def normalisers(
             kk = kT[:, j : j + chunk_keys]
             s = torch.addmm(neg_r, qq, kk, out=buf[:n, : kk.shape[1]])  # x - r
             s.clamp_(min=EXP_FLOOR)
-            if block is not None:
+            if block is not None and gamma in _ROOT_GAMMAS:
+                y = s.exp_()  # exp(gamma x) from exp(x) by a square root: half the cost
+                eg = _root_power(y, gamma, buf_g[:n, : kk.shape[1]])
+            elif block is not None:
                 eg = torch.mul(s, gamma, out=buf_g[:n, : kk.shape[1]]).exp_()
+                y = s.exp_()
+            else:
+                y = s.exp_()
+            if block is not None:
                 block[i : i + n, j // BLOCK : (j + kk.shape[1]) // BLOCK] = eg.view(
                     n, -1, BLOCK
                 ).sum(dim=2)
-            total[i : i + n] += s.exp_().sum(dim=1)
+            total[i : i + n] += y.sum(dim=1)
     lse = total.log_().add_(ref)
     block_log = None
     bad = ~torch.isfinite(lse)

@@ -5,7 +5,13 @@ import math
 import pytest
 import torch
 
-from surfemb_core.pose.distributions import BLOCK, REF_STRIDE, augment_keys, normalisers
+from surfemb_core.pose.distributions import (
+    BLOCK,
+    EXP_FLOOR,
+    REF_STRIDE,
+    augment_keys,
+    normalisers,
+)
 
 
 def _problem(scale: float, p: int = 70, m: int = 3000, e: int = 12, seed: int = 0):
@@ -26,19 +32,28 @@ def _reference(q: torch.Tensor, k: torch.Tensor, gamma: float):
     return torch.logsumexp(logits, dim=1), torch.logsumexp(padded.view(q.shape[0], -1, BLOCK), 2)
 
 
+@pytest.mark.parametrize("gamma", [1.5, 0.5, 1.0, 1.2])
 @pytest.mark.parametrize("scale", [1.0, 20.0, 80.0, 300.0])
-def test_normalisers_match_logsumexp(scale):
+def test_normalisers_match_logsumexp(scale, gamma):
     """lse to float32 precision at any query scale (sharp distributions put most logits far
-    below the maximum, where exp is clamped); blocks within 40 nats of the best one exact."""
+    below the maximum, where exp is clamped); blocks within 40 nats of the best one exact.
+    Both ways to the sharpened masses: square roots of exp (gamma 0.5, 1, 1.5) and a second
+    exp (any other gamma)."""
     q, k = _problem(scale)
-    lse_ref, bl_ref = _reference(q, k, 1.5)
-    lse, bl = normalisers(q.float(), augment_keys(k.float()), 1.5, chunk_pixels=16,
+    lse_ref, bl_ref = _reference(q, k, gamma)
+    lse, bl = normalisers(q.float(), augment_keys(k.float()), gamma, chunk_pixels=16,
                           chunk_keys=1024)  # fmt: skip
     assert torch.allclose(lse.double(), lse_ref, rtol=0, atol=2e-6 * max(1.0, scale))
-    near = bl_ref >= bl_ref.amax(dim=1, keepdim=True) - 40
+    # exact within 40 nats of the best block (within gamma * |EXP_FLOOR| - 15 for a small
+    # gamma: below that, keys are clamped)
+    window = min(40.0, -gamma * EXP_FLOOR - 15.0)
+    near = bl_ref >= bl_ref.amax(dim=1, keepdim=True) - window
     assert torch.allclose(bl.double()[near], bl_ref[near], rtol=0, atol=4e-6 * max(1.0, scale))
+    # far blocks stay far: 30 nats below the best block (for a small gamma, where the clamp
+    # gamma * EXP_FLOOR lifts them, below the window)
+    far = min(30.0, window - 1.0)
     assert bool((bl.double()[~near] <= bl_ref.amax(dim=1, keepdim=True).expand_as(bl)[~near]
-                 - 30).all())  # fmt: skip
+                 - far).all())  # fmt: skip
     lse_only, none = normalisers(q.float(), augment_keys(k.float()), None, 16, 1024)
     assert none is None and torch.allclose(lse_only, lse, rtol=0, atol=2e-6 * max(1.0, scale))
 
