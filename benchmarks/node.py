@@ -6,18 +6,25 @@ console script uses: ``--executor events``, rclpy's EventsExecutor, its default,
 loopback DDS), one frame at a time (each waits for its ``~/detections``; the waiting
 thread sleeps on a condition, it does not poll). Per frame (``time.perf_counter``):
 
-* latency = ``~/detections`` received by the driver's callback - start of the driver's
-  ``publish`` of the frame's four messages (image 256 x 192 rgb8, depth 16UC1, camera info,
-  detections);
+The driver stands for the nodes around ``surfemb_node``: it serialises the frame's four
+messages before the frame (image 256 x 192 rgb8, depth 16UC1, camera info, detections; timed
+apart as ``upstream_serialise``), publishes the bytes, and subscribes to ``~/detections`` as
+bytes (``raw``), deserialising them after their arrival is stamped (``downstream_deserialise``).
+Those two are the neighbours' own costs (rclpy's, in Python; a C++ driver or planner takes
+microseconds), so they are reported beside the node's overhead, not in it, and
+``overhead_python_endpoints`` = overhead + both is the figure for Python neighbours.
+
+* latency = the bytes of ``~/detections`` arrive in the driver's callback - start of the
+  driver's ``publish`` of the frame's four serialised messages;
 * core = ``FramePipeline.process``'s own wall time (``FrameResult.timings["total"]``);
 * overhead = latency - core, split exactly (per frame the three parts add up to it):
   ``dds_in`` (driver publish start -> the node's subscription callback that completes the
-  frame hands it over: the driver's serialisation (``driver_publish``), DDS transport, the
-  executor taking and deserialising the four messages, the synchroniser),
+  frame hands it over: the DDS writes (``driver_publish``), transport, the executor taking
+  the four messages, the node reading them, the synchroniser),
   ``node_internal`` (hand-over -> ``publish`` of ``~/detections`` returned, minus core: the
   wake-up of the inference thread, message -> numpy conversion, the pipeline call's own
   bookkeeping, building and serialising ``~/detections``), ``dds_out`` (that ``publish``
-  returned -> the driver's callback got the message: transport, deserialisation, executor);
+  returned -> the driver's callback got the bytes: transport, executor);
 * ``node_internal_all_outputs``: hand-over -> every output published, minus core (the
   outputs after ``~/detections`` do not delay it, but they cost the node CPU).
 
@@ -134,7 +141,7 @@ def _graph(params, outputs: str = "detections", executor: str = "events"):
     pose_topics = ("mug", "power_drill", "can") if outputs == "all" else ()
     g = NodeGraph(OracleFactory(_truth()), params, namespace="/bench", executor=executor,
                   record=("detections",) if outputs == "detections" else None,
-                  pose_topics=pose_topics)
+                  pose_topics=pose_topics, raw_outputs=("detections",))
     assert g.change_state(label="configure").success, "configure failed"
     assert g.change_state(label="activate").success, "activate failed"
     assert g.wait_connected(), "driver and node did not connect"
@@ -158,6 +165,9 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections",
             executor: str = "events") -> dict:
     """Per detection count: latency, core, overhead and where the overhead goes (see
     ``main``'s docstring of the JSON keys)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from vision_msgs.msg import Detection3DArray
+
     from surfemb_ros.testing import frame_messages
 
     g = _graph(BENCH_PARAMS, outputs, executor)
@@ -176,13 +186,21 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections",
             for r in range(repeats + 1):  # the first is a warm-up
                 sec += 1
                 _stamp(msgs, sec)
+                # the upstream nodes' serialisation, timed apart from the frame (a C++
+                # driver and detector do it in microseconds; rclpy's is reported beside)
+                t_ser = time.perf_counter()
+                wire = [(topic, serialize_message(m)) for topic, m in msgs.all()]
+                ser = time.perf_counter() - t_ser
                 k = g.count("detections")
                 c_pub = time.process_time()
-                t_pub = g.publish(msgs)
+                t_pub = g.publish(wire)
                 t_pub_end = t_pub + g.last_publish_s
                 assert g.wait_count("detections", k + 1, 300), "no ~/detections"
-                t_recv = g.received["detections"][k][0]
+                t_recv, raw = g.received["detections"][k]  # the bytes' arrival
                 c_recv = time.process_time()  # (a little after t_recv: the wake-up)
+                t_de = time.perf_counter()
+                deserialize_message(raw, Detection3DArray)  # a Python consumer's next step
+                deser = time.perf_counter() - t_de
                 assert g.wait_for(lambda s=sec: g.node.latencies and
                                   g.node.latencies[-1].stamp_ns == s * 10**9, 10)
                 ft = g.node.latencies[-1]
@@ -193,6 +211,9 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections",
                 rows.append({
                     "latency": lat, "core": ft.core_s, "overhead": lat - ft.core_s,
                     "driver_publish": t_pub_end - t_pub,
+                    "upstream_serialise": ser,
+                    "downstream_deserialise": deser,
+                    "overhead_python_endpoints": lat - ft.core_s + ser + deser,
                     "dds_in": ft.t_in - t_pub,
                     "node_to_detections": ft.t_detections - ft.t_in - ft.core_s,
                     "node_all_outputs": ft.latency_s - ft.core_s,
@@ -214,6 +235,9 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections",
                 "overhead_ms_median": med["overhead"],
                 "overhead_ms_p90": p90["overhead"],
                 "overhead_ms_min": _ms(min(r_["overhead"] for r_ in rows)),
+                "upstream_serialise_ms_median": med["upstream_serialise"],
+                "downstream_deserialise_ms_median": med["downstream_deserialise"],
+                "overhead_python_endpoints_ms_median": med["overhead_python_endpoints"],
                 "node_internal_overhead_ms_median": med["node_to_detections"],
                 "node_internal_all_outputs_ms_median": med["node_all_outputs"],
                 "dds_in_ms_median": med["dds_in"],
@@ -235,7 +259,10 @@ def latency(repeats: int, counts=(1, 10), outputs: str = "detections",
                   f" in {o['dds_in_ms_median']:.2f} (driver publish "
                   f"{o['driver_publish_ms_median']:.2f}) + node "
                   f"{o['node_internal_overhead_ms_median']:.2f} + out "
-                  f"{o['dds_out_ms_median']:.2f}; node with every output "
+                  f"{o['dds_out_ms_median']:.2f}; with rclpy (de)serialisation at both ends "
+                  f"{o['overhead_python_endpoints_ms_median']:.2f} (upstream "
+                  f"{o['upstream_serialise_ms_median']:.2f}, downstream "
+                  f"{o['downstream_deserialise_ms_median']:.2f}); node with every output "
                   f"{o['node_internal_all_outputs_ms_median']:.2f}; CPU: node "
                   f"{o['node_cpu_ms_median']:.2f}, process beside the core "
                   f"{o['process_cpu_overhead_ms_median']:.2f}; stages "
@@ -254,7 +281,7 @@ def soak(frames: int, rate: float, warmup: int, executor: str = "events") -> dic
         base = [frame_messages(_frames(objects, 1), 0) for _ in range(1)]
         t0 = time.perf_counter()
         rss0 = None
-        samples = []
+        samples, loads = [], []
         for i in range(frames):
             target = t0 + i / rate
             now = time.perf_counter()
@@ -267,6 +294,7 @@ def soak(frames: int, rate: float, warmup: int, executor: str = "events") -> dic
                 rss0 = _rss_mb()
             if i % 500 == 0:
                 samples.append((i, round(_rss_mb(), 1)))
+                loads.append(round(_loadavg()[0], 2))
                 print(f"frame {i}: RSS {samples[-1][1]:.1f} MB, served "
                       f"{g.node.counters['frames_processed']}, dropped "
                       f"{g.node.counters['frames_dropped']}", flush=True)
@@ -293,6 +321,10 @@ def soak(frames: int, rate: float, warmup: int, executor: str = "events") -> dic
             "latency_ms_first_10pct": round(float(first), 2),
             "latency_ms_last_10pct": round(float(last), 2),
             "latency_drift_ms": round(float(last - first), 2),
+            # served frames in ten equal groups, in order: where a drift happens
+            "latency_ms_median_by_tenth": [round(float(np.median(c)) * 1e3, 2) for c in
+                                           np.array_split(np.asarray(lat), 10) if len(c)],
+            "loadavg_by_500_frames": loads,
         }
     finally:
         g.close()
@@ -329,9 +361,9 @@ def main(argv=None) -> int:
             res["detections"] = latency(args.repeats, counts, "detections", args.executor)
         if args.outputs in ("all", "both"):
             res["all_outputs"] = latency(args.repeats, counts, "all", args.executor)
-    res.update({"device": "cpu", "torch_threads": 1, "executor": args.executor, "wall_s_total": round(
-        time.perf_counter() - t, 1), "loadavg_start": load0, "loadavg_end": _loadavg(),
-        "cpu_count": os.cpu_count()})
+    res.update({"device": "cpu", "torch_threads": 1, "executor": args.executor,
+                "wall_s_total": round(time.perf_counter() - t, 1), "loadavg_start": load0,
+                "loadavg_end": _loadavg(), "cpu_count": os.cpu_count()})
     line = json.dumps(res)
     if args.out:
         with open(args.out, "w") as f:

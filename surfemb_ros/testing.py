@@ -141,6 +141,9 @@ class NodeGraph:
         executor_threads: threads of the multi-threaded executor.
         record: the outputs to subscribe to (default: all; a benchmark may take only
             ``("detections",)``, as a typical downstream node does).
+        raw_outputs: outputs subscribed to as serialised bytes (``raw=True``): ``received``
+            then holds the bytes as they arrived (their receipt time before any
+            deserialisation) and :meth:`messages` deserialises them.
 
     Attributes:
         node: the ``SurfEmbNode``.
@@ -152,7 +155,7 @@ class NodeGraph:
                  node_name: str = "surfemb_node", input_reliable: bool = True,
                  pose_topics: tuple[str, ...] = (), namespace: str = "",
                  executor_threads: int = 3, record: tuple[str, ...] | None = None,
-                 executor: str = "multi"):
+                 executor: str = "multi", raw_outputs: tuple[str, ...] = ()):
         check_environment()
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
@@ -173,6 +176,8 @@ class NodeGraph:
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)  # notified on every received output
         self.last_publish_s: float = 0.0  # seconds the last publish() call took
+        self._raw = frozenset(raw_outputs)
+        self._types: dict[str, type] = {}
         self._make_io(f"{self.ns}/{node_name}", input_reliable, pose_topics, record)
         if executor == "multi":
             self.executor = MultiThreadedExecutor(num_threads=executor_threads,
@@ -233,7 +238,9 @@ class NodeGraph:
 
                 q = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.subs.append(d.create_subscription(typ, topic, self._keep(key), q))
+            self._types[key] = typ
+            self.subs.append(d.create_subscription(typ, topic, self._keep(key), q,
+                                                   raw=key in self._raw))
         self._overlay_sub = None
         self._overlay_topic = f"{name}/debug/overlay"
         self.node_path = name  # fully qualified node name
@@ -288,8 +295,14 @@ class NodeGraph:
             return len(self.received[key])
 
     def messages(self, key: str) -> list:
+        """The messages of output ``key`` received so far (raw outputs deserialised)."""
         with self._lock:
-            return [m for _, m in self.received[key]]
+            got = [m for _, m in self.received[key]]
+        if key in self._raw:
+            from rclpy.serialization import deserialize_message
+
+            got = [deserialize_message(m, self._types[key]) for m in got]
+        return got
 
     def wait_connected(self, timeout: float = 20.0) -> bool:
         """Wait until the node subscribes to every input and the node's publishers see the
@@ -305,7 +318,8 @@ class NodeGraph:
         return self.wait_for(ok, timeout)
 
     def publish(self, msgs: FrameMessages | list[tuple[str, object]]) -> float:
-        """Publish a frame's messages (detections last); returns ``time.perf_counter()``."""
+        """Publish a frame's messages (detections last; each a message or its serialised
+        bytes); returns ``time.perf_counter()`` before the first ``publish``."""
         items = msgs.all() if isinstance(msgs, FrameMessages) else msgs
         t = time.perf_counter()
         for topic, m in items:

@@ -190,9 +190,11 @@ def test_overlay_only_while_subscribed(graph, frame):
 def test_outputs_are_built_only_for_subscribers_and_diagnostics_run_on_a_timer(oracle, frame):
     """A downstream that takes ~/detections only: the node builds nothing else per frame (no
     poses, pose topics, /tf, markers), ~/detections still equals the core, and /diagnostics
-    come from the node's timer at the set period, with or without frames."""
+    come from the node's timer at the set period, with or without frames. The downstream takes
+    ~/detections as bytes (as benchmarks.node does); they deserialise to the core's poses."""
     params = dict(FAST_PARAMS, diagnostics_period=0.2)
-    g = NodeGraph(oracle, params, namespace="/sub", record=("detections", "diagnostics"))
+    g = NodeGraph(oracle, params, namespace="/sub", record=("detections", "diagnostics"),
+                  raw_outputs=("detections",))
     try:
         assert g.change_state(label="configure").success
         assert g.change_state(label="activate").success
@@ -212,7 +214,9 @@ def test_outputs_are_built_only_for_subscribers_and_diagnostics_run_on_a_timer(o
         # /tf is global: another graph of this test run may listen to it
         tf_subscribed = g.node._pubs["tf"].get_subscription_count() > 0
         assert c["published_tf"] == int(tf_subscribed)
+        assert isinstance(g.received["detections"][-1][1], bytes)
         out = g.messages("detections")[-1]
+        assert type(out).__name__ == "Detection3DArray" and out.header.stamp.sec == 77
         direct = [r for r in _direct(oracle, msgs, 77, 5).instances if r.ok]
         assert [d.results[0].pose.pose for d in out.detections] == [
             conv.pose_to_msg(r.pose) for r in direct]
