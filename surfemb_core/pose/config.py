@@ -116,7 +116,9 @@ class EstimatorConfig:
         prior_n_samples: with a prior (warm start, ``estimate(..., prior=...)``) at most this
             many correspondence sets are drawn ...
         prior_max_scored: ... and at most this many sampled hypotheses are scored beside the
-            prior poses (tracking at lower cost).
+            prior poses (tracking at lower cost; 300 / 50 rather than 1,000 / 100 since the
+            cold path got cheaper: measured on the pipeline's tracking test, CPU per frame
+            -36 to -54 % against -16 to -27 % with 1,000 / 100, MSSD 0.043 against 0.086 d).
         batch_workers: ``estimate_batch`` runs the per-crop stages of this many crops at once
             in worker threads (inter-op parallelism; 1 = one after the other). Results do not
             depend on it.
@@ -161,8 +163,8 @@ class EstimatorConfig:
     refine_select: str = "score"
     distinct_angle_deg: float = 15.0
     distinct_translation: float = 0.1
-    prior_n_samples: int = 1_000
-    prior_max_scored: int = 100
+    prior_n_samples: int = 300
+    prior_max_scored: int = 50
     batch_workers: int = 1
 
     def __post_init__(self) -> None:

@@ -323,8 +323,9 @@ def test_warm_start_cuts_the_estimator_time(warm_cold):
     over the frame's crops; CPU, not wall time, which on a shared machine measures the load)
     is at least 20 % lower with the previous poses as priors (accuracy: the test above).
 
-    Measured 19:30 UTC (load 6.8, 1 torch thread): cold 1.40 s, warm 0.90 s CPU (-35 %);
-    wall 1.65 s -> 1.15 s."""
+    Measured 2026-12-18 23:28 UTC (load 3-4, 1 torch thread), prior_n_samples 300 /
+    prior_max_scored 50: cold 0.86 / 0.65 s, warm 0.55 / 0.30 s CPU (-36 / -54 %); with the
+    earlier 1,000 / 100 the saving had shrunk to 6-27 % as the cold path got cheaper."""
     cold, warm, _, _ = warm_cold
 
     def cpu(r):
