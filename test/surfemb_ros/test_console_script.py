@@ -16,8 +16,7 @@ import pytest
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not importable")
 pytest.importorskip("vision_msgs.msg", reason="vision_msgs not built (bash scripts/setup.sh)")
 
-# about a minute on a loaded 2-core machine (checkpoint, surface samples, keys, one frame)
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros]
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -31,6 +30,18 @@ def _script() -> str:
     return found
 
 
+def test_an_unknown_executor_is_refused_by_name(tmp_path):
+    """``-p executor:=...`` other than events / single: exit status 2 and a message that names
+    the parameter and the value, before anything is loaded."""
+    proc = subprocess.run([_script(), "--ros-args", "-r", f"__ns:=/ex{os.getpid()}",
+                           "-p", "executor:=multi"], capture_output=True, text=True,
+                          timeout=60, cwd=tmp_path, env=dict(os.environ))
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "executor: 'multi' is not one of events, single" in proc.stdout + proc.stderr
+
+
+# about a minute on a loaded 2-core machine (checkpoint, surface samples, keys, one frame)
+@pytest.mark.slow
 def test_console_script_serves_the_demo_objects_with_the_shipped_params(ros_context, tmp_path):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
