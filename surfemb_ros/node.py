@@ -41,8 +41,10 @@ true poses), so tests check exact pose values without a trained network.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import re
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -733,8 +735,25 @@ def make_executor(kind: str = "events", context=None, logger=None):
                 logger.warning("executor: rclpy has no experimental EventsExecutor; "
                                "using the SingleThreadedExecutor")
         else:
-            return EventsExecutor(context=context)
+            # EventsExecutor() calls faulthandler.enable() on sys.stderr, which raises where
+            # stderr is no file (a notebook, captured output): give it the process's stderr
+            stream = _stream_with_fileno(sys.stderr) or _stream_with_fileno(sys.__stderr__)
+            if stream is not None:
+                with contextlib.redirect_stderr(stream):
+                    return EventsExecutor(context=context)
+            if logger is not None:
+                logger.warning("executor: no stderr file for the EventsExecutor's fault "
+                               "handler; using the SingleThreadedExecutor")
     return SingleThreadedExecutor(context=context)
+
+
+def _stream_with_fileno(stream):
+    """``stream`` when it is backed by a file descriptor, else None."""
+    try:
+        stream.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is an OSError
+        return None
+    return stream
 
 
 def spin_guarded(executor, node, should_stop: Callable[[], bool] | None = None) -> None:

@@ -385,6 +385,17 @@ def test_the_executor_parameter(graph):
         ex.shutdown()
     with pytest.raises(ConfigError, match="executor: 'multi' is not one of events, single"):
         make_executor("multi", graph.context)
+    # stderr without a file descriptor (a notebook, captured output): the EventsExecutor's
+    # faulthandler.enable() must not fail (the demo's replay runs with captured output)
+    import contextlib
+    import io
+
+    with contextlib.redirect_stderr(io.StringIO()):
+        ex = make_executor("events", graph.context)
+    try:
+        assert type(ex).__name__ == "EventsExecutor"
+    finally:
+        ex.shutdown()
 
 
 def test_parameter_ranges_and_core_validation(graph):
