@@ -118,7 +118,7 @@ class EstimatorConfig:
         prior_max_scored: ... and at most this many sampled hypotheses are scored beside the
             prior poses (tracking at lower cost; 300 / 50 rather than 1,000 / 100 since the
             cold path got cheaper: measured on the pipeline's tracking test, CPU per frame
-            -36 to -54 % against -16 to -27 % with 1,000 / 100, MSSD 0.043 against 0.086 d).
+            -36 to -54 % against -6 to -27 % with 1,000 / 100, MSSD 0.043 against 0.086 d).
         batch_workers: ``estimate_batch`` runs the per-crop stages of this many crops at once
             in worker threads (inter-op parallelism; 1 = one after the other). Results do not
             depend on it.
