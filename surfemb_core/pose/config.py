@@ -24,6 +24,14 @@ class EstimatorConfig:
             time, stopping once ``max_scored`` have survived or ``n_samples`` were drawn: the
             scored hypotheses are still the first survivors in draw order, without solving sets
             that could never be scored. 0 draws all ``n_samples`` at once.
+        stop_support: adaptive termination (RANSAC-style): after each sampling chunk the
+            hypotheses so far are scored, and drawing stops once the best one has at least
+            this many hypotheses in its basin (``distinct_angle_deg``,
+            ``distinct_translation``): a pose that many independent draws agree on is not
+            beaten by more draws of the same distributions. Hard crops (flat distributions,
+            symmetric objects) rarely agree and keep drawing. 0 (authors): draw until
+            ``max_scored`` survived or ``n_samples`` were drawn. Measured in
+            docs/python_api.md.
         downsample: integer factor of the crop downsampling for hypotheses and scoring
             (queries and mask logits average-pooled ``downsample x downsample``).
         mask_max_pool: kernel of the spatial max-pooling of the mask log-probabilities and of the
@@ -40,7 +48,8 @@ class EstimatorConfig:
             about this many per pixel of the expected silhouette (two sides of the object),
             at least ``min_score_points`` and at most all of them.
         min_score_points: lower bound of that subset.
-        hypothesis_batch: hypotheses z-buffered and scored per chunk (memory bound).
+        hypothesis_batch: hypotheses whose ``s_C`` is computed per chunk, in order of their
+            upper bound (the z-buffers take ``scoring.ZBUFFER_CHUNK`` at a time).
         score_all: compute ``s_C`` for every hypothesis. When False (default) hypotheses are
             scored in order of their upper bound ``s_M / log 2`` (``s_C <= 0``) and the rest is
             skipped once no later one can beat the best total score: the same best hypothesis,
@@ -128,6 +137,7 @@ class EstimatorConfig:
     n_samples: int = 10_000
     max_scored: int = 1_000
     sampling_chunk: int = 2_500
+    stop_support: int = 10
     downsample: int = 3
     mask_max_pool: int = 3
     min_span: float = 0.1
@@ -209,6 +219,8 @@ class EstimatorConfig:
         ):
             if getattr(self, name) < 1:
                 raise bad(name, "must be >= 1")
+        if self.stop_support < 0:
+            raise bad("stop_support", "must be >= 0")
         if self.sampling_chunk < 0:
             raise bad("sampling_chunk", "must be >= 0")
         if self.num_threads < 0:
@@ -260,7 +272,7 @@ class EstimatorConfig:
         """
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
-            refine_top_k=1, refine_outlier=0.0,
+            refine_top_k=1, refine_outlier=0.0, stop_support=0,
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

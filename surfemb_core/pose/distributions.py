@@ -38,25 +38,12 @@ def augment_keys(keys: torch.Tensor) -> torch.Tensor:
 
 REF_STRIDE = 16  # every REF_STRIDE-th key gives each pixel's reference logit
 
-# Sharpening exponents whose power of y = exp(x) is taken with square roots and products
-# (``sqrt`` costs about half of ``exp`` in torch's vectorised CPU kernels), rather than a
-# second ``exp(gamma x)``. Only those with ``gamma x`` above -88 at ``EXP_FLOOR``: a result
-# below float32's normal range would take the slow path of denormal arithmetic.
-_ROOT_GAMMAS = (0.5, 1.0, 1.5)
-
-
-def _root_power(y: torch.Tensor, gamma: float, out: torch.Tensor) -> torch.Tensor:
-    """``y ** gamma`` for ``gamma`` in ``_ROOT_GAMMAS`` (relative error about 2e-6 in float32).
-
-    Args:
-        y: (n, m) positive values, ``exp(x)`` with ``x >= EXP_FLOOR``.
-        gamma: 0.5, 1 or 1.5.
-        out: (n, m) buffer for the result.
-    """
-    if gamma == 1.0:
-        return out.copy_(y)
-    r = torch.sqrt(y, out=out)
-    return r.mul_(y) if gamma == 1.5 else r
+# The tiles work in bits (logits x log2 e) and take ``exp2``: torch's vectorised CPU ``exp2``
+# costs about half of ``exp`` (measured 0.62 against 1.07-1.25 ns per float32 on AVX2, and
+# less than ``sqrt``); the factor is folded into the queries, so it costs nothing per element.
+LOG2E = 1.4426950408889634
+_FLOOR_BITS = EXP_FLOOR * LOG2E
+_MIN_EXP2 = -126.0  # below, float32 results are denormal (slow arithmetic)
 
 
 def _normalisers_exact(
@@ -113,37 +100,35 @@ def normalisers(
     m_pad = keys_aug.shape[0]
     chunk_keys = max(BLOCK, chunk_keys // BLOCK * BLOCK)
     q_aug = torch.cat([queries, queries.new_ones(p, 1)], dim=1)
+    q_bits = q_aug * LOG2E  # logits in bits: 2 ** (x log2 e) = exp(x)
     kT = keys_aug.T.contiguous()
     k_ref = kT[:, ::REF_STRIDE].contiguous()
     total = queries.new_zeros(p)
-    ref = queries.new_empty(p)
+    ref = queries.new_empty(p)  # bits
     block = queries.new_empty(p, m_pad // BLOCK) if gamma is not None else None
+    g_floor = None if gamma is None or gamma * _FLOOR_BITS >= _MIN_EXP2 else _MIN_EXP2
     cp, ck = min(chunk_pixels, max(p, 1)), min(chunk_keys, m_pad)
     buf = queries.new_empty(cp, ck)
     buf_g = queries.new_empty(cp, ck) if gamma is not None else None
     for i in range(0, p, chunk_pixels):
-        qq = q_aug[i : i + chunk_pixels]
+        qq = q_bits[i : i + chunk_pixels]
         n = qq.shape[0]
         r = (qq @ k_ref).amax(dim=1)
         ref[i : i + n] = r
         neg_r = -r[:, None]
         for j in range(0, m_pad, chunk_keys):
             kk = kT[:, j : j + chunk_keys]
-            s = torch.addmm(neg_r, qq, kk, out=buf[:n, : kk.shape[1]])  # x - r
-            s.clamp_(min=EXP_FLOOR)
-            if block is not None and gamma in _ROOT_GAMMAS:
-                y = s.exp_()  # exp(gamma x) from exp(x) by a square root: half the cost
-                eg = _root_power(y, gamma, buf_g[:n, : kk.shape[1]])
-            elif block is not None:
-                eg = torch.mul(s, gamma, out=buf_g[:n, : kk.shape[1]]).exp_()
-                y = s.exp_()
-            else:
-                y = s.exp_()
+            s = torch.addmm(neg_r, qq, kk, out=buf[:n, : kk.shape[1]])  # (x - r) log2 e
+            s.clamp_(min=_FLOOR_BITS)
             if block is not None:
-                block[i : i + n, j // BLOCK : (j + kk.shape[1]) // BLOCK] = eg.view(
+                eg = torch.mul(s, gamma, out=buf_g[:n, : kk.shape[1]])
+                if g_floor is not None:
+                    eg.clamp_(min=g_floor)
+                block[i : i + n, j // BLOCK : (j + kk.shape[1]) // BLOCK] = eg.exp2_().view(
                     n, -1, BLOCK
                 ).sum(dim=2)
-            total[i : i + n] += y.sum(dim=1)
+            total[i : i + n] += s.exp2_().sum(dim=1)
+    ref /= LOG2E  # nats
     lse = total.log_().add_(ref)
     block_log = None
     bad = ~torch.isfinite(lse)

@@ -43,10 +43,14 @@ from surfemb_core.pose.distributions import augment_keys, normalisers
 from surfemb_core.pose.hypotheses import Candidates, CorrespondenceSampler, make_hypotheses
 from surfemb_core.pose.refine import refine_pose, refinement_image
 from surfemb_core.pose.scoring import (
+    ZBUFFER_CHUNK,
+    ZPoints,
     corr_scores,
+    keys_to_indices,
     mask_scores,
     neighbour_table,
-    zbuffer_indices,
+    zbuffer,
+    zbuffer_keys,
 )
 from surfemb_core.pose.types import CropObservation, ObjectSurface, PoseEstimate, PoseHypotheses
 
@@ -166,7 +170,14 @@ class _Prepared:
 class _Scorer:
     """Scores poses of one crop: ``s = s_M / log 2 + s_C / log |S|`` (internal)."""
 
-    def __init__(self, est: PoseEstimator, pc: _Prepared, lse: torch.Tensor, generator):
+    def __init__(
+        self,
+        est: PoseEstimator,
+        pc: _Prepared,
+        lse: torch.Tensor,
+        generator,
+        corr_ub: torch.Tensor | None = None,
+    ):
         cfg = est.config
         self.cfg = cfg
         M = pc.points.shape[0]
@@ -185,7 +196,8 @@ class _Scorer:
             sub = torch.arange(M, device=dev)
         self.pts_dec = pc.points[sub]
         self.keys_score = torch.cat([pc.keys[sub], pc.keys.new_ones(n_dec, 1)], dim=1)
-        self.K_ds_t = torch.from_numpy(pc.K_ds).to(dev)
+        self.K_ds_f = torch.from_numpy(pc.K_ds).to(dev).float()
+        self.zpoints = ZPoints.of(self.pts_dec) if n_dec <= 65536 else None
         if cfg.exact_background_normalisers or cfg.background_norm_keys >= M:
             self.keys_bg, self.bg_corr = augment_keys(pc.keys), 0.0
         else:
@@ -194,16 +206,43 @@ class _Scorer:
             self.bg_corr = math.log(M / cfg.background_norm_keys)
         self.q_flat = pc.q_ds.reshape(-1, pc.q_ds.shape[2])
         self.nbr = None
+        self.corr_ub = None if corr_ub is None else corr_ub.view(-1)
+        self.last_corr_bound = None
 
-    def indices(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        pc, hb = self.pc, self.cfg.hypothesis_batch
+    def zbuffers(
+        self, R: torch.Tensor, t: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Z-buffers of poses (B, 3, 3), (B, 3) and their ``s_M``, a cache-sized chunk at a time.
+
+        Returns:
+            idx: (B, h * w) int32 nearest point per pixel (-1 empty); s_m: (B,) nats;
+            covered: (B,) bool, the pose covers at least one pixel.
+        """
+        pc = self.pc
         nh = R.shape[0]
-        idx = torch.empty(nh, pc.h * pc.w, dtype=torch.long, device=R.device)
-        for i in range(0, nh, hb):
-            idx[i : i + hb] = zbuffer_indices(
-                R[i : i + hb], t[i : i + hb], self.pts_dec, self.K_ds_t.float(), pc.h, pc.w
-            )
-        return idx
+        idx = torch.empty(nh, pc.h * pc.w, dtype=torch.int32, device=R.device)
+        s_m = torch.empty(nh, device=R.device)
+        c_ub = torch.zeros(nh, device=R.device)
+        covered = torch.empty(nh, dtype=torch.bool, device=R.device)
+        log_pos = pc.log_pos_mp.reshape(-1)
+        log_neg = pc.log_neg_mp.reshape(-1)
+        for i in range(0, nh, ZBUFFER_CHUNK):
+            j = min(nh, i + ZBUFFER_CHUNK)
+            if self.zpoints is None:  # more than 65,536 scoring points: 32-bit depths
+                part = zbuffer(R[i:j], t[i:j], self.pts_dec, self.K_ds_f, pc.h, pc.w)[0].int()
+            else:
+                part = keys_to_indices(
+                    zbuffer_keys(R[i:j], t[i:j], self.zpoints, self.K_ds_f, pc.h, pc.w)
+                )
+            idx[i:j] = part
+            cov = part >= 0
+            s_m[i:j] = mask_scores(cov, log_pos, log_neg)
+            cnt = cov.sum(dim=1)
+            covered[i:j] = cnt > 0
+            if self.corr_ub is not None:
+                c_ub[i:j] = (cov.float() @ self.corr_ub) / cnt.clamp_min(1)
+        self.last_corr_bound = c_ub
+        return idx, s_m, covered
 
     def corr(self, idx: torch.Tensor) -> torch.Tensor:
         """``s_C`` of the hypotheses with z-buffers ``idx`` (B, h * w)."""
@@ -226,10 +265,6 @@ class _Scorer:
             )
         return corr_scores(idx, self.keys_score, self.nbr)
 
-    def mask(self, idx: torch.Tensor) -> torch.Tensor:
-        pc = self.pc
-        return mask_scores(idx >= 0, pc.log_pos_mp.reshape(-1), pc.log_neg_mp.reshape(-1))
-
     def total(self, s_m: torch.Tensor, s_c: torch.Tensor) -> torch.Tensor:
         return s_m / math.log(2.0) + s_c / math.log(self.M)
 
@@ -238,10 +273,112 @@ class _Scorer:
         dev = self.pc.points.device
         Rt = torch.as_tensor(R, device=dev).float()
         tt = torch.as_tensor(t, device=dev).float()
-        idx = self.indices(Rt, tt)
-        covered = (idx >= 0).any(dim=1)
-        tot = self.total(self.mask(idx), self.corr(idx)).double()
+        idx, s_m, covered = self.zbuffers(Rt, tt)
+        tot = self.total(s_m, self.corr(idx)).double()
         return torch.where(covered, tot, -math.inf).cpu().numpy()
+
+
+# hypotheses of highest bound given s_C after each sampling chunk for the stopping rule
+_STOP_CHECK_SCORED = 20
+
+
+class _Pool:
+    """The hypotheses of one crop as they are drawn: z-buffers, ``s_M``, bounds, ``s_C``.
+
+    Hypotheses are added a sampling chunk at a time (:meth:`add`); :meth:`score` computes
+    ``s_C`` of the pending ones in order of their upper bound until none can beat the best
+    total (all of them with ``score_all``), so the best hypothesis is the same whether they
+    arrive at once or in chunks (internal).
+    """
+
+    def __init__(self, scorer: _Scorer, capacity: int, cfg: EstimatorConfig, device):
+        self.scorer = scorer
+        self.cfg = cfg
+        p = scorer.pc.h * scorer.pc.w
+        self.idx = torch.empty(capacity, p, dtype=torch.int32, device=device)
+        self.s_m = torch.empty(capacity, device=device)
+        self.bound = torch.empty(capacity, device=device)
+        self.s_c = torch.full((capacity,), math.nan, device=device)
+        self.covered = torch.empty(capacity, dtype=torch.bool, device=device)
+        self.R: list[torch.Tensor] = []  # float64 chunks
+        self.t: list[torch.Tensor] = []
+        self.n = 0
+        self.best = -math.inf
+
+    def add(self, R: torch.Tensor, t: torch.Tensor) -> None:
+        """Z-buffer (k, 3, 3), (k, 3) float64 poses and append them."""
+        k = R.shape[0]
+        if k == 0:
+            return
+        a, b = self.n, self.n + k
+        idx, s_m, cov = self.scorer.zbuffers(R.float(), t.float())
+        self.idx[a:b] = idx
+        self.s_m[a:b] = s_m
+        self.covered[a:b] = cov
+        # upper bound of the total: s_C is at most the mean of its pixels' bounds (<= 0)
+        bound = self.scorer.total(s_m, self.scorer.last_corr_bound)
+        self.bound[a:b] = torch.where(cov, bound, -math.inf)
+        self.R.append(R)
+        self.t.append(t)
+        self.n = b
+
+    def score(self, limit: int | None = None) -> None:
+        """``s_C`` of the pending hypotheses that could still beat the best total.
+
+        Args:
+            limit: at most this many, those of highest bound (the best so far for the
+                stopping rule, at a bounded cost); None: all that could win.
+        """
+        n, hb = self.n, self.cfg.hypothesis_batch
+        pending = torch.isnan(self.s_c[:n]).nonzero()[:, 0]
+        if pending.numel() == 0:
+            return
+        order = pending[torch.argsort(self.bound[pending], descending=True, stable=True)]
+        if limit is not None:
+            order, hb = order[:limit], limit
+        for i in range(0, order.numel(), hb):
+            sel = order[i : i + hb]
+            if not self.cfg.score_all and float(self.bound[sel[0]]) <= self.best:
+                break  # no later hypothesis can beat the best total score
+            self.s_c[sel] = self.scorer.corr(self.idx[sel])
+            self.best = max(self.best, float(self.scorer.total(self.s_m[sel], self.s_c[sel]).max()))
+
+    def support(self, diameter: float) -> int:
+        """Hypotheses in the basin of the best scored one (``distinct_*`` of the config)."""
+        tot = self.scorer.total(self.s_m[: self.n], self.s_c[: self.n])
+        tot = torch.where(self.covered[: self.n], tot, -math.inf).nan_to_num(nan=-math.inf)
+        i = int(torch.argmax(tot))
+        if not math.isfinite(float(tot[i])):
+            return 0
+        R, t = torch.cat(self.R), torch.cat(self.t)
+        cos = ((R[i][None] * R).sum(dim=(1, 2)) - 1.0) / 2.0
+        same = (cos >= math.cos(math.radians(self.cfg.distinct_angle_deg))) & (
+            (t - t[i]).norm(dim=1) < self.cfg.distinct_translation * diameter
+        )
+        return int(same.sum())
+
+
+def _corr_upper_bounds(
+    pc: _Prepared, lse_c: torch.Tensor, block_log: torch.Tensor, cfg: EstimatorConfig
+) -> torch.Tensor | None:
+    """Per-pixel upper bound (h, w) of the max-pooled ``log p(c_u | u)`` that ``s_C`` averages.
+
+    No key's sharpened mass ``exp(gamma q.k)`` exceeds that of its block, so
+    ``max_c q.k <= max_B block_log / gamma`` (nats; at most ``log(64) / gamma`` too high) and
+    ``log p(c | u) <= max_B block_log / gamma - lse``; then max-pooled like the scores. Pixels
+    without normalisers (outside the sampled region) get 0, the trivial bound. None when the
+    blocks cover a key subset only (``hypothesis_keys``): the scoring keys are not all in it.
+    """
+    if pc.hsub is not None:
+        return None
+    ub = torch.zeros(pc.h * pc.w, device=lse_c.device)
+    # 1e-3 nats of margin for float32 rounding between this and the scoring's dot products
+    ub[pc.cand] = (block_log.amax(dim=1) / cfg.gamma - lse_c + 1e-3).clamp_max_(0.0)
+    ub = ub.view(1, 1, pc.h, pc.w)
+    pool = cfg.mask_max_pool
+    if pool > 1:
+        ub = F.max_pool2d(ub, pool, 1, pool // 2)
+    return ub.view(pc.h, pc.w)
 
 
 def distinct_top(
@@ -573,10 +710,6 @@ class PoseEstimator:
             max_scored = min(max_scored, cfg.prior_max_scored)
         K_ds_t = torch.from_numpy(pc.K_ds).to(dev)
         chunk = n_samples if cfg.sampling_chunk == 0 else cfg.sampling_chunk
-        Rs, ts = [], []
-        if priors:
-            Rs.append(torch.as_tensor(np.stack([p.R_cam_obj for p in priors]), device=dev))
-            ts.append(torch.as_tensor(np.stack([p.t_cam_obj for p in priors]), device=dev))
         n_pruned = {"span": 0, "p3p": 0, "depth": 0, "facing": 0}
         drawn = survived = 0
         span_side = float(max(h, w))
@@ -587,6 +720,20 @@ class PoseEstimator:
         sampler = CorrespondenceSampler(
             pc.log_pos.reshape(-1)[cand], q_flat[cand], lse_c, block_log, pc.keys_aug, cfg.gamma
         )
+        timer.lap("sampling")
+        # the scorer draws its point subset before the correspondences, so the draws do not
+        # depend on when hypotheses are scored (stop_support)
+        pool = _Pool(
+            _Scorer(self, pc, lse, generator, _corr_upper_bounds(pc, lse_c, block_log, cfg)),
+            max_scored + len(priors), cfg, dev,
+        )  # fmt: skip
+        if priors:
+            pool.add(
+                torch.as_tensor(np.stack([q.R_cam_obj for q in priors]), device=dev),
+                torch.as_tensor(np.stack([q.t_cam_obj for q in priors]), device=dev),
+            )
+        timer.lap("scoring")
+        pending: list[tuple[torch.Tensor, torch.Tensor]] = []
         while drawn < n_samples and survived < max_scored:
             k = min(chunk, n_samples - drawn)
             rows, pts = sampler.draw(4 * k, generator)
@@ -599,41 +746,40 @@ class PoseEstimator:
                 xy, obj_pts, obj_nrm, K_ds_t, pc.depth_side, diameter, cfg, span_side,
                 max_scored - survived,
             )  # fmt: skip
-            Rs.append(part.R)
-            ts.append(part.t)
+            pending.append((part.R, part.t))
             for name, v in part.n_pruned.items():
                 n_pruned[name] += v
             drawn += k
             survived += part.n_survived
             timer.lap("p3p")
-        cands = Candidates(torch.cat(Rs), torch.cat(ts), drawn, n_pruned, survived)
-        if cands.R.shape[0] == 0:
+            more = drawn < n_samples and survived < max_scored
+            if cfg.stop_support > 0 and more and part.R.shape[0] > 0:
+                # adaptive termination: score what was drawn; stop once the best hypothesis
+                # has stop_support hypotheses in its basin
+                for R_, t_ in pending:
+                    pool.add(R_, t_)
+                pending = []
+                pool.score(limit=_STOP_CHECK_SCORED)
+                stop = pool.support(diameter) >= cfg.stop_support
+                timer.lap("scoring")
+                if stop:
+                    break
+        if pool.n + sum(int(R_.shape[0]) for R_, _ in pending) == 0:
             return self._fail(
                 "no pose hypothesis survived pruning "
-                + ", ".join(f"{k}: -{v}" for k, v in cands.n_pruned.items()),
+                + ", ".join(f"{k}: -{v}" for k, v in n_pruned.items()),
                 timer,
-                PoseHypotheses.empty(cands.n_sampled, cands.n_pruned),
+                PoseHypotheses.empty(drawn, n_pruned),
             )
 
         # -- scoring
-        scorer = _Scorer(self, pc, lse, generator)
-        R_all = cands.R.float()
-        t_all = cands.t.float()
-        nh = R_all.shape[0]
-        hb = cfg.hypothesis_batch
-        idx_all = scorer.indices(R_all, t_all)
-        s_m = scorer.mask(idx_all)
-        covered = (idx_all >= 0).any(dim=1)
-        bound = torch.where(covered, s_m / math.log(2.0), -math.inf)  # s_C <= 0
-        order_m = torch.argsort(bound, descending=True, stable=True)
-        s_c = torch.full((nh,), math.nan, dtype=s_m.dtype, device=dev)
-        best = -math.inf
-        for i in range(0, nh, hb):
-            sel = order_m[i : i + hb]
-            if not cfg.score_all and float(bound[sel[0]]) <= best:
-                break  # no later hypothesis can beat the best total score
-            s_c[sel] = scorer.corr(idx_all[sel])
-            best = max(best, float(scorer.total(s_m[sel], s_c[sel]).max()))
+        for R_, t_ in pending:
+            pool.add(R_, t_)
+        pool.score()
+        nh = pool.n
+        s_m, s_c, bound, covered = pool.s_m[:nh], pool.s_c[:nh], pool.bound[:nh], pool.covered[:nh]
+        cands = Candidates(torch.cat(pool.R), torch.cat(pool.t), drawn, n_pruned, survived)
+        scorer = pool.scorer
         score = scorer.total(s_m, s_c).double()
         score = torch.where(covered, score, -math.inf)
         # scored hypotheses first (by score), then the unscored ones by their bound

@@ -9,6 +9,7 @@ products it needs instead of indexing a pixel x point table.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -80,56 +81,106 @@ def zbuffer(
     return idx, depth
 
 
-def zbuffer_indices(
-    R: torch.Tensor, t: torch.Tensor, points: torch.Tensor, K: torch.Tensor, h: int, w: int
+# hypotheses per z-buffer pass: the (B, 4, n) products of 25 poses x ~12,000 points stay in
+# cache (measured 147 against 172 ms per 1,000 hypotheses with 100 at a time, one thread)
+ZBUFFER_CHUNK = 25
+_EMPTY32 = torch.iinfo(torch.int32).max
+_EMPTY_DEPTH = 32767 << 16  # packed keys at or above this: no point landed
+
+
+@dataclass(frozen=True)
+class ZPoints:
+    """Object points prepared for repeated z-buffering (:func:`zbuffer_keys`).
+
+    Attributes:
+        homog: (n, 4) points with a 1 appended, mm.
+        centre: (3,) centre of their bounding sphere (the mean), mm.
+        radius: bounding-sphere radius about ``centre``, mm.
+    """
+
+    homog: torch.Tensor
+    centre: torch.Tensor
+    radius: float
+
+    @classmethod
+    def of(cls, points: torch.Tensor) -> ZPoints:
+        """From (n, 3) points (float32 recommended)."""
+        centre = points.mean(dim=0)
+        radius = float((points - centre).norm(dim=1).max()) + 1e-6
+        homog = torch.cat([points, points.new_ones(points.shape[0], 1)], dim=1)
+        return cls(homog, centre, radius)
+
+
+def zbuffer_keys(
+    R: torch.Tensor, t: torch.Tensor, zp: ZPoints, K: torch.Tensor, h: int, w: int
 ) -> torch.Tensor:
-    """Like :func:`zbuffer` but indices only, with int32 keys (faster; at most 65,536 points).
+    """Packed (15-bit depth, 16-bit point index) key of the nearest point per pixel.
 
     Depth is quantised to 15 bits over the points' bounding sphere of each pose (steps of
-    ``diameter / 32766``); the point index takes the low 16 bits. Ties within a step go to the
-    lower index. One (B, 4, n) product gives the shifted pixel coordinates and the quantised
-    depth, so a point costs about a dozen elementwise operations.
+    ``diameter / 32766``); the point index takes the low 16 bits (at most 65,536 points).
+    Ties within a step go to the lower index. One (B, 4, n) product gives the shifted pixel
+    coordinates and the quantised depth, so a point costs about a dozen elementwise
+    operations.
+
+    Args:
+        R: (B, 3, 3) rotations object -> camera; t: (B, 3) translations, mm.
+        zp: the points (:meth:`ZPoints.of`), n <= 65,536.
+        K: (3, 3) intrinsics of the (h, w) image.
 
     Returns:
-        idx: (B, h * w) long index of the nearest point, -1 where no point landed.
+        (B, h * w) int32 keys; ``>= _EMPTY_DEPTH`` where no point landed (see
+        :func:`keys_to_indices`).
     """
     b = R.shape[0]
-    n = points.shape[0]
-    if n > 65536:
-        return zbuffer(R, t, points, K, h, w)[0]
-    dt = points.dtype
-    dev = points.device
+    n = zp.homog.shape[0]
+    dt = zp.homog.dtype
+    dev = zp.homog.device
     R, t = R.to(dt), t.to(dt)
     w2, hw2 = w + 2, (h + 2) * (w + 2)
-    centre = points.mean(dim=0)
-    radius = float((points - centre).norm(dim=1).max()) + 1e-6
-    lo = R[:, 2] @ centre + t[:, 2] - radius  # (B,) nearest possible depth per pose
-    q = 32766.0 / (2 * radius)
+    lo = R[:, 2] @ zp.centre + t[:, 2] - zp.radius  # (B,) nearest possible depth per pose
+    q = 32766.0 / (2 * zp.radius)
     Rt = torch.cat([R, t[:, :, None]], dim=2)  # (B, 3, 4)
     P = K.to(dt) @ Rt
     # rows: u + 1.5 z, v + 1.5 z (bordered buffer, floor of the nearest centre), z, and the
     # quantised depth (z - lo) * q
     P = torch.cat([P[:, :2] + 1.5 * P[:, 2:3], P[:, 2:3], q * Rt[:, 2:3]], dim=1)
     P[:, 3, 3] -= q * lo
-    ph = torch.cat([points, points.new_ones(n, 1)], dim=1)
-    uvzq = torch.matmul(P, ph.T)  # (B, 4, n)
+    uvzq = torch.matmul(P, zp.homog.T)  # (B, 4, n)
     z = uvzq[:, 2]
-    x = torch.div(uvzq[:, 0], z).clamp_(0, w + 1).trunc_()  # trunc == floor on [0, w + 1]
-    y = torch.div(uvzq[:, 1], z).clamp_(0, h + 1).trunc_()
+    # floor_, not trunc_ (equal on [0, w + 1]): torch's CPU trunc_ is about 10x slower
+    x = torch.div(uvzq[:, 0], z).clamp_(0, w + 1).floor_()
+    y = torch.div(uvzq[:, 1], z).clamp_(0, h + 1).floor_()
     flat = torch.addcmul(x, y, torch.tensor(float(w2), dtype=dt, device=dev))
-    flat = flat.nan_to_num_(0.0, 0.0, 0.0).long()  # 0/0 (z = 0) -> the border
     zq = uvzq[:, 3].clamp_(0, 32766)
     behind = lo <= 0  # poses whose bounding sphere reaches the camera plane (rare)
     ok = torch.isfinite(lo)
-    if bool(behind.any()) or not bool(ok.all()):
+    if bool(behind.any()) or not bool(ok.all()):  # only then can z be 0 or not finite
         bad = (z <= 0) | ~torch.isfinite(z) | ~ok[:, None]
         zq = torch.where(bad, 32767.0, zq)
-        flat = torch.where(bad, 0, flat)
+        flat = torch.where(bad, 0.0, flat.nan_to_num_(0.0, 0.0, 0.0))  # -> the border
     key = (zq.int() << 16).add_(torch.arange(n, dtype=torch.int32, device=dev))
-    buf = torch.full((b, hw2), torch.iinfo(torch.int32).max, dtype=torch.int32, device=dev)
-    buf.scatter_reduce_(1, flat, key, reduce="amin", include_self=True)
-    buf = buf.view(b, h + 2, w2)[:, 1:-1, 1:-1].reshape(b, h * w)
-    return torch.where(buf >= (32767 << 16), -1, buf & 0xFFFF).long()
+    buf = torch.full((b, hw2), _EMPTY32, dtype=torch.int32, device=dev)
+    buf.scatter_reduce_(1, flat.long(), key, reduce="amin", include_self=True)
+    return buf.view(b, h + 2, w2)[:, 1:-1, 1:-1].reshape(b, h * w)
+
+
+def keys_to_indices(keys: torch.Tensor) -> torch.Tensor:
+    """Point index per pixel from :func:`zbuffer_keys` (same shape, int32, -1 where empty)."""
+    return torch.where(keys >= _EMPTY_DEPTH, -1, keys & 0xFFFF)
+
+
+def zbuffer_indices(
+    R: torch.Tensor, t: torch.Tensor, points: torch.Tensor, K: torch.Tensor, h: int, w: int
+) -> torch.Tensor:
+    """Like :func:`zbuffer` but indices only, with 15-bit depths (faster; see
+    :func:`zbuffer_keys`); more than 65,536 points take :func:`zbuffer`.
+
+    Returns:
+        idx: (B, h * w) long index of the nearest point, -1 where no point landed.
+    """
+    if points.shape[0] > 65536:
+        return zbuffer(R, t, points, K, h, w)[0]
+    return keys_to_indices(zbuffer_keys(R, t, ZPoints.of(points), K, h, w)).long()
 
 
 def neighbour_table(queries: torch.Tensor, lse: torch.Tensor, pool: int) -> torch.Tensor:

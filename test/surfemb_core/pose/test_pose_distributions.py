@@ -32,13 +32,13 @@ def _reference(q: torch.Tensor, k: torch.Tensor, gamma: float):
     return torch.logsumexp(logits, dim=1), torch.logsumexp(padded.view(q.shape[0], -1, BLOCK), 2)
 
 
-@pytest.mark.parametrize("gamma", [1.5, 0.5, 1.0, 1.2])
+@pytest.mark.parametrize("gamma", [1.5, 0.5, 1.0, 1.2, 2.0])
 @pytest.mark.parametrize("scale", [1.0, 20.0, 80.0, 300.0])
 def test_normalisers_match_logsumexp(scale, gamma):
     """lse to float32 precision at any query scale (sharp distributions put most logits far
     below the maximum, where exp is clamped); blocks within 40 nats of the best one exact.
-    Both ways to the sharpened masses: square roots of exp (gamma 0.5, 1, 1.5) and a second
-    exp (any other gamma)."""
+    The tiles take exp2 of logits in bits; gamma 2 also clamps the sharpened logits above
+    float32's denormal range."""
     q, k = _problem(scale)
     lse_ref, bl_ref = _reference(q, k, gamma)
     lse, bl = normalisers(q.float(), augment_keys(k.float()), gamma, chunk_pixels=16,

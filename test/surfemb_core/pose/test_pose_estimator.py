@@ -10,6 +10,7 @@ import torch
 import surfemb_core
 from surfemb_core.errors import ConfigError, IntrinsicsError, RenderError, ShapeError
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.geometry.rotations import rotation_angle
 from surfemb_core.objects.model import load_bop_models
 from surfemb_core.objects.sampling import even_surface_samples
 from surfemb_core.pose import (
@@ -215,7 +216,10 @@ def test_estimate_batch_matches_sequential(mug):
 
 
 def test_warm_start_is_cheaper_at_equal_accuracy(mug):
-    """Tracking: the previous pose as prior needs far fewer hypotheses for the same result."""
+    """Tracking: the previous pose as prior needs far fewer hypotheses for the same result.
+
+    The work is compared by counts (sets drawn, hypotheses scored), not by CPU seconds, which
+    move with the machine's load; ``benchmarks`` and the slow pipeline test time it."""
     from surfemb_core.geometry.rotations import axis_angle_to_matrix
 
     rng = np.random.default_rng(12)
@@ -226,7 +230,7 @@ def test_warm_start_is_cheaper_at_equal_accuracy(mug):
     )
     gt = first.pose
     ok_cold = ok_warm = 0
-    t_cold, t_warm = [], []
+    n_cold, n_warm = [], []
     prev = None
     for i in range(4):
         # the object moves a little between frames (3 degrees, 5 mm)
@@ -240,10 +244,11 @@ def test_warm_start_is_cheaper_at_equal_accuracy(mug):
         assert rw.hypotheses.n_prior == 1 and rw.hypotheses.n_sampled <= 200
         ok_cold += _mssd(rc.pose, c.pose, mug.verts) < 0.1 * mug.obj.diameter
         ok_warm += _mssd(rw.pose, c.pose, mug.verts) < 0.1 * mug.obj.diameter
-        t_cold.append(rc.cpu_timings["total"] - rc.cpu_timings["refine"])
-        t_warm.append(rw.cpu_timings["total"] - rw.cpu_timings["refine"])
+        assert len(rw.hypotheses) <= 21  # the prior and at most prior_max_scored sampled
+        n_cold.append(rc.hypotheses.n_sampled)
+        n_warm.append(rw.hypotheses.n_sampled)
     assert ok_warm >= ok_cold >= 3
-    assert np.median(t_warm) < 0.6 * np.median(t_cold)
+    assert np.median(n_warm) * 5 <= np.median(n_cold)
 
 
 def test_top_k_refinement_records_candidates(mug):
@@ -403,7 +408,8 @@ def test_defaults_full_size(objects):
 
 def test_sampling_stops_once_enough_hypotheses_survive(mug):
     c = mug.crop(np.random.default_rng(10))
-    cfg = EstimatorConfig(n_samples=5_000, max_scored=50, sampling_chunk=200, refine=False)
+    cfg = EstimatorConfig(n_samples=5_000, max_scored=50, sampling_chunk=200, refine=False,
+                          stop_support=0)  # fmt: skip
     r = PoseEstimator(cfg).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
     h = r.hypotheses
     assert len(h) == 50 and h.n_survived >= 50
@@ -417,3 +423,42 @@ def test_num_threads_is_restored(mug):
     cfg = EstimatorConfig(n_samples=300, max_scored=50, refine=False, num_threads=2)
     r = PoseEstimator(cfg).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
     assert r.pose is not None and torch.get_num_threads() == before
+
+
+def _basin(h, i: int, cfg: EstimatorConfig, diameter: float) -> int:
+    ang = np.degrees(rotation_angle(h.R_cam_obj[i][None], h.R_cam_obj))
+    dist = np.linalg.norm(h.t_cam_obj - h.t_cam_obj[i], axis=1)
+    return int(((ang < cfg.distinct_angle_deg) & (dist < cfg.distinct_translation * diameter)).sum())
+
+
+def test_adaptive_termination_stops_once_the_best_basin_is_agreed(mug):
+    """Sharp crop: drawing stops after a chunk where the best hypothesis has ``stop_support``
+    hypotheses in its basin, and the result is what scoring those same draws at once gives."""
+    c = mug.crop(np.random.default_rng(21))
+    cfg = EstimatorConfig(refine=False, stop_support=10)
+    r = PoseEstimator(cfg).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
+    h = r.hypotheses
+    assert r.pose is not None, r.failure
+    assert h.n_sampled < cfg.n_samples and h.n_survived < cfg.max_scored
+    assert h.n_sampled % cfg.sampling_chunk == 0
+    assert _basin(h, 0, cfg, mug.obj.diameter) >= 10
+    assert _mssd(r.pose, c.pose, mug.verts) < 0.25 * mug.obj.diameter  # unrefined
+    # the same draws without the rule (the scorer's subset is drawn first, so the draws
+    # are the same): the same hypotheses and the same best one
+    once = dataclasses.replace(cfg, stop_support=0, n_samples=h.n_sampled)
+    r0 = PoseEstimator(once).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
+    h0 = r0.hypotheses
+    assert h0.n_sampled == h.n_sampled and len(h0) == len(h)
+    np.testing.assert_array_equal(np.sort(h0.t_cam_obj, axis=0), np.sort(h.t_cam_obj, axis=0))
+    np.testing.assert_array_equal(h0.R_cam_obj[0], h.R_cam_obj[0])
+    assert h0.score[0] == pytest.approx(h.score[0], abs=1e-6)  # s_C batched differently
+
+
+def test_adaptive_termination_keeps_drawing_without_agreement(mug):
+    """Soft crop (flat distributions): hypotheses rarely agree, so every set is drawn."""
+    c = mug.crop(np.random.default_rng(22), query_scale=5.0, noise=1.0)
+    cfg = EstimatorConfig(refine=False, stop_support=10, n_samples=5_000)
+    r = PoseEstimator(cfg).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
+    h = r.hypotheses
+    assert h.n_sampled == cfg.n_samples or h.n_survived >= cfg.max_scored
+    assert _basin(h, 0, cfg, mug.obj.diameter) < 10
