@@ -40,6 +40,7 @@ ESTIMATOR_RANGES: dict[str, tuple] = {
     "n_samples": (1, 10_000_000),
     "max_scored": (1, 1_000_000),
     "sampling_chunk": (0, 10_000_000),
+    "stop_support": (0, 1_000_000),
     "downsample": (1, 32),
     "mask_max_pool": (1, 31),
     "min_span": (0.0, 0.999),

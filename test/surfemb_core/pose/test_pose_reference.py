@@ -347,3 +347,63 @@ def test_only_correct_scoring_picks_the_right_rotation_of_a_sphere():
         right_mask += _rotation_error_deg(h.R_cam_obj[best_mask], pose.R_cam_obj) < 15.0
     assert right_total >= 13
     assert right_mask <= right_total - 3  # the problem needs s_C: the mask alone is wrong more
+
+
+def test_corr_upper_bound_is_the_block_bound_and_bounds_every_s_c():
+    """The per-pixel bound that lets scoring skip hypotheses (``_corr_upper_bounds``) equals
+    ``max_B log sum_{c in B} exp(gamma q.k_c) / gamma - lse`` (blocks of 64 keys; 3 x 3
+    max-pooled; 0 outside the sampled region), is at least the best ``log p(c|u)`` of its
+    neighbourhood, and bounds ``s_C`` of every hypothesis through the mean over its pixels."""
+    from surfemb_core.pose.distributions import BLOCK
+    from surfemb_core.pose.estimator import _corr_upper_bounds
+    from surfemb_core.pose.scoring import zbuffer_indices
+
+    rng = np.random.default_rng(13)
+    surface = sphere_surface(10 * BLOCK, 40.0, KEY_FN)  # 10 blocks
+    obs, _ = sphere_crop(
+        rng, res=6, f=25.0, z=500.0, radius=40.0, key_fn=KEY_FN, query_scale=6.0, noise=0.3,
+        blur_px=0.0, mask_logit=5.0, mask_blur_px=0.8,
+    )  # fmt: skip
+    cfg = EstimatorConfig(downsample=1, n_samples=3_000, max_scored=60, refine=False,
+                          score_all=True)  # fmt: skip
+    est = PoseEstimator(cfg)
+    pc = est._prepare(obs, surface)
+    lse_c, block_log = normalisers(pc.q_ds.reshape(-1, 12)[pc.cand], pc.keys_aug, cfg.gamma)
+    ub = _corr_upper_bounds(pc, lse_c, block_log, cfg).double().numpy()
+
+    _, log_p, lse = brute_table(obs, surface)
+    q = np.asarray(obs.queries, dtype=np.float64).reshape(36, -1)
+    logits = (q @ np.asarray(surface.keys, dtype=np.float64).T).reshape(36, 10, BLOCK)
+    block = np.log(np.exp(GAMMA * logits).sum(axis=2))  # (P, blocks)
+    cand = np.zeros(36, dtype=bool)
+    cand[pc.cand.numpy()] = True
+    assert 0 < cand.sum() < 36
+    per_pixel = np.where(cand, np.minimum(0.0, block.max(axis=1) / GAMMA - lse + 1e-3), 0.0)
+    best = np.where(cand, log_p.max(axis=1), 0.0)
+
+    def pooled(img):
+        img = img.reshape(6, 6)
+        out = np.empty_like(img)
+        for v in range(6):
+            for u in range(6):
+                out[v, u] = img[max(0, v - 1) : v + 2, max(0, u - 1) : u + 2].max()
+        return out
+
+    np.testing.assert_allclose(ub, pooled(per_pixel), atol=1e-4)
+    assert np.all(ub >= pooled(best) - 1e-9)  # a bound
+    # and not the trivial one where the whole neighbourhood was sampled
+    inner = pooled(np.where(cand, 0.0, 1.0)) == 0
+    assert inner.sum() >= 4 and np.all(ub[inner] < -0.1)
+
+    res = est.estimate(obs, surface, torch.Generator().manual_seed(0))
+    h = res.hypotheses
+    K = torch.as_tensor(obs.K_crop, dtype=torch.float32)
+    idx = zbuffer_indices(torch.as_tensor(h.R_cam_obj).float(), torch.as_tensor(h.t_cam_obj).float(),
+                          torch.as_tensor(surface.points), K, 6, 6)  # fmt: skip
+    checked = 0
+    for i in range(len(h)):
+        cov = (idx[i] >= 0).numpy()
+        if cov.any():
+            assert h.corr_score[i] <= ub.reshape(-1)[cov].mean() + 1e-6
+            checked += 1
+    assert checked >= 20
