@@ -144,6 +144,22 @@ def normalisers(
     return lse, block_log
 
 
+def _rel_block_masses(block_log: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Block masses relative to each row's largest, float32, and that largest (P,).
+
+    Relative log-masses are clamped at -80 before ``exp`` (float32's slow denormal path
+    starts near -87); a block that far below the best one weighs at most 1e-35 of it.
+    """
+    mx = block_log.amax(dim=1)
+    return (block_log - mx[:, None]).clamp_(min=-80.0).exp_(), mx
+
+
+def block_lse(block_log: torch.Tensor) -> torch.Tensor:
+    """``logsumexp`` over each row's blocks (P,), float64 (computed in float32)."""
+    w, mx = _rel_block_masses(block_log)
+    return w.sum(dim=1, dtype=torch.float64).log_() + mx.double()
+
+
 def block_cdf(block_log: torch.Tensor) -> torch.Tensor:
     """Flattened per-row block CDFs, offset by the row: row r spans (r, r + 1].
 
@@ -154,11 +170,11 @@ def block_cdf(block_log: torch.Tensor) -> torch.Tensor:
         (P * B,) float64, monotone (for one ``searchsorted`` over all rows).
     """
     p = block_log.shape[0]
-    w = torch.softmax(block_log.to(torch.float64), dim=1)
-    cdf = torch.cumsum(w, dim=1)
-    cdf = cdf / cdf[:, -1:]
-    offs = torch.arange(p, device=w.device, dtype=w.dtype)[:, None]
-    return (cdf + offs).reshape(-1).contiguous()
+    w, _ = _rel_block_masses(block_log)
+    cdf = torch.cumsum(w, dim=1, dtype=torch.float64)
+    cdf /= cdf[:, -1:].clone()
+    cdf += torch.arange(p, device=w.device, dtype=torch.float64)[:, None]
+    return cdf.reshape(-1)
 
 
 def sample_blocks(

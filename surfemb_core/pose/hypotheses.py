@@ -7,7 +7,12 @@ from dataclasses import dataclass
 import torch
 
 from surfemb_core.pose.config import EstimatorConfig
-from surfemb_core.pose.distributions import block_cdf, sample_blocks, sample_in_blocks
+from surfemb_core.pose.distributions import (
+    block_cdf,
+    block_lse,
+    sample_blocks,
+    sample_in_blocks,
+)
 from surfemb_core.pose.p3p import p4p_select
 
 
@@ -55,8 +60,7 @@ class CorrespondenceSampler:
         keys_aug: torch.Tensor,
         gamma: float,
     ):
-        # float64: float32 exp takes a slow path below -88 (blocks far below the best one)
-        lse_g = torch.logsumexp(block_log.to(torch.float64), dim=1)
+        lse_g = block_lse(block_log)
         logw = gamma * log_prob_mask + lse_g - gamma * lse
         self.pixel_w = torch.softmax(logw.to(torch.float64), dim=0)
         self.flat_cdf = block_cdf(block_log)

@@ -71,3 +71,19 @@ def test_normalisers_fall_back_when_the_reference_misses_the_maximum():
     assert abs(float(lse[3]) - float(lse_ref[3])) < 1e-4
     near = bl_ref[3] >= bl_ref[3].max() - 40
     assert torch.allclose(bl[3].double()[near], bl_ref[3][near], atol=1e-4)
+
+
+def test_block_cdf_and_lse_match_float64():
+    """The sampler's block CDFs and block logsumexp (float32 inside) against float64, with
+    spreads of hundreds of nats between a row's blocks (sharp distributions)."""
+    from surfemb_core.pose.distributions import block_cdf, block_lse
+
+    g = torch.Generator().manual_seed(0)
+    bl = torch.randn(50, 300, generator=g) * 60 + torch.randn(50, 1, generator=g) * 1000
+    assert torch.allclose(block_lse(bl), torch.logsumexp(bl.double(), dim=1), rtol=0, atol=1e-4)
+    w = torch.softmax(bl.double(), dim=1)
+    cdf = torch.cumsum(w, dim=1)
+    ref = (cdf / cdf[:, -1:] + torch.arange(50, dtype=torch.float64)[:, None]).reshape(-1)
+    got = block_cdf(bl)
+    assert got.dtype == torch.float64 and float((got - ref).abs().max()) < 1e-6
+    assert bool((got[1:] >= got[:-1]).all())
