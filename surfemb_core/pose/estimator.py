@@ -207,16 +207,16 @@ class _Scorer:
         self.q_flat = pc.q_ds.reshape(-1, pc.q_ds.shape[2])
         self.nbr = None
         self.corr_ub = None if corr_ub is None else corr_ub.view(-1)
-        self.last_corr_bound = None
 
     def zbuffers(
         self, R: torch.Tensor, t: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Z-buffers of poses (B, 3, 3), (B, 3) and their ``s_M``, a cache-sized chunk at a time.
 
         Returns:
             idx: (B, h * w) int32 nearest point per pixel (-1 empty); s_m: (B,) nats;
-            covered: (B,) bool, the pose covers at least one pixel.
+            covered: (B,) bool, the pose covers at least one pixel; c_ub: (B,) upper bound of
+            ``s_C`` (the mean of the per-pixel bounds over the covered pixels; 0 without them).
         """
         pc = self.pc
         nh = R.shape[0]
@@ -241,8 +241,7 @@ class _Scorer:
             covered[i:j] = cnt > 0
             if self.corr_ub is not None:
                 c_ub[i:j] = (cov.float() @ self.corr_ub) / cnt.clamp_min(1)
-        self.last_corr_bound = c_ub
-        return idx, s_m, covered
+        return idx, s_m, covered, c_ub
 
     def corr(self, idx: torch.Tensor) -> torch.Tensor:
         """``s_C`` of the hypotheses with z-buffers ``idx`` (B, h * w)."""
@@ -273,7 +272,7 @@ class _Scorer:
         dev = self.pc.points.device
         Rt = torch.as_tensor(R, device=dev).float()
         tt = torch.as_tensor(t, device=dev).float()
-        idx, s_m, covered = self.zbuffers(Rt, tt)
+        idx, s_m, covered, _ = self.zbuffers(Rt, tt)
         tot = self.total(s_m, self.corr(idx)).double()
         return torch.where(covered, tot, -math.inf).cpu().numpy()
 
@@ -311,12 +310,12 @@ class _Pool:
         if k == 0:
             return
         a, b = self.n, self.n + k
-        idx, s_m, cov = self.scorer.zbuffers(R.float(), t.float())
+        idx, s_m, cov, c_ub = self.scorer.zbuffers(R.float(), t.float())
         self.idx[a:b] = idx
         self.s_m[a:b] = s_m
         self.covered[a:b] = cov
         # upper bound of the total: s_C is at most the mean of its pixels' bounds (<= 0)
-        bound = self.scorer.total(s_m, self.scorer.last_corr_bound)
+        bound = self.scorer.total(s_m, c_ub)
         self.bound[a:b] = torch.where(cov, bound, -math.inf)
         self.R.append(R)
         self.t.append(t)
@@ -341,7 +340,8 @@ class _Pool:
             if not self.cfg.score_all and float(self.bound[sel[0]]) <= self.best:
                 break  # no later hypothesis can beat the best total score
             self.s_c[sel] = self.scorer.corr(self.idx[sel])
-            self.best = max(self.best, float(self.scorer.total(self.s_m[sel], self.s_c[sel]).max()))
+            tot = self.scorer.total(self.s_m[sel], self.s_c[sel])
+            self.best = max(self.best, float(tot.max()))
 
     def support(self, diameter: float) -> int:
         """Hypotheses in the basin of the best scored one (``distinct_*`` of the config)."""
@@ -777,7 +777,8 @@ class PoseEstimator:
             pool.add(R_, t_)
         pool.score()
         nh = pool.n
-        s_m, s_c, bound, covered = pool.s_m[:nh], pool.s_c[:nh], pool.bound[:nh], pool.covered[:nh]
+        s_m, s_c = pool.s_m[:nh], pool.s_c[:nh]
+        bound, covered = pool.bound[:nh], pool.covered[:nh]
         cands = Candidates(torch.cat(pool.R), torch.cat(pool.t), drawn, n_pruned, survived)
         scorer = pool.scorer
         score = scorer.total(s_m, s_c).double()

@@ -428,7 +428,8 @@ def test_num_threads_is_restored(mug):
 def _basin(h, i: int, cfg: EstimatorConfig, diameter: float) -> int:
     ang = np.degrees(rotation_angle(h.R_cam_obj[i][None], h.R_cam_obj))
     dist = np.linalg.norm(h.t_cam_obj - h.t_cam_obj[i], axis=1)
-    return int(((ang < cfg.distinct_angle_deg) & (dist < cfg.distinct_translation * diameter)).sum())
+    same = (ang < cfg.distinct_angle_deg) & (dist < cfg.distinct_translation * diameter)
+    return int(same.sum())
 
 
 def test_adaptive_termination_stops_once_the_best_basin_is_agreed(mug):

@@ -398,8 +398,8 @@ def test_corr_upper_bound_is_the_block_bound_and_bounds_every_s_c():
     res = est.estimate(obs, surface, torch.Generator().manual_seed(0))
     h = res.hypotheses
     K = torch.as_tensor(obs.K_crop, dtype=torch.float32)
-    idx = zbuffer_indices(torch.as_tensor(h.R_cam_obj).float(), torch.as_tensor(h.t_cam_obj).float(),
-                          torch.as_tensor(surface.points), K, 6, 6)  # fmt: skip
+    R, t = torch.as_tensor(h.R_cam_obj).float(), torch.as_tensor(h.t_cam_obj).float()
+    idx = zbuffer_indices(R, t, torch.as_tensor(surface.points), K, 6, 6)
     checked = 0
     for i in range(len(h)):
         cov = (idx[i] >= 0).numpy()
