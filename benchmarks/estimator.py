@@ -1,7 +1,8 @@
 """Pose estimator benchmark: a family of synthetic oracle conditions, accuracy and seconds.
 
 Run: ``python -m benchmarks.estimator [--crops 6] [--samples 75000] [--conditions all]
-[--configs default,authors] [--threads N] [--device cpu] [--loaded-crops 4] [--inter-op]``.
+[--configs default,authors] [--threads N] [--device cpu] [--loaded-crops 4] [--hog-nice 0]
+[--inter-op]``.
 
 Every condition renders an object at random poses into 224 x 224 crops and builds oracle network
 outputs (``surfemb_core.pose.synthetic``): queries ``scale x`` unit random Fourier features of the
@@ -17,10 +18,11 @@ Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best 
 (before refinement) and of the final pose, median wall and CPU seconds per crop. ``default`` is
 ``EstimatorConfig()``; ``authors`` the authors' configuration of the same method on the same
 inputs (``EstimatorConfig.authors()``: every hypothesis scored, one refinement of the best).
-The loaded mode times the default setting on ``--loaded-crops`` sharp crops while a second
-process keeps both cores busy (two spinning workers). ``--inter-op`` also times one frame of
-``--inter-op-crops`` crops through ``estimate_batch`` with 1 and 2 inter-op workers. The hog runs
-at nice 19 (the machine is shared).
+The loaded mode times the default setting on ``--loaded-crops`` sharp crops while two spinning
+worker processes keep both cores busy, at the estimator's priority by default (``--hog-nice
+0``; 19 was the default before 2026-12-19 and lets the estimator take whatever it needs).
+``--inter-op`` also times one frame of ``--inter-op-crops`` crops through ``estimate_batch``
+with 1 and 2 inter-op workers.
 Give ``cat /proc/loadavg`` beside every figure: the load average is printed and in the JSON.
 CUDA runs when ``--device cuda`` and a GPU is present. The last printed line is JSON.
 """
@@ -88,8 +90,8 @@ def authors_config() -> EstimatorConfig:
     return EstimatorConfig(score_all=True)
 
 
-def _hog(stop) -> None:  # pragma: no cover - runs in a child process
-    os.nice(19)  # the machine is shared: the hog yields to everyone else's work
+def _hog(stop, niceness: int) -> None:  # pragma: no cover - runs in a child process
+    os.nice(niceness)
     x = 0
     while not stop.is_set():
         for _ in range(100_000):
@@ -97,12 +99,20 @@ def _hog(stop) -> None:  # pragma: no cover - runs in a child process
 
 
 class CpuHog:
-    """Two spinning worker processes (both cores busy) for the loaded mode."""
+    """Spinning worker processes (both cores busy) for the loaded mode.
 
-    def __init__(self, n: int = 2):
+    Args:
+        n: processes.
+        niceness: their ``nice`` increment: 0 competes with the estimator as another node of
+            a robot would (the default of ``--hog-nice``); 19 only soaks up idle time.
+    """
+
+    def __init__(self, n: int = 2, niceness: int = 0):
         ctx = mp.get_context("spawn")
         self.stop = ctx.Event()
-        self.procs = [ctx.Process(target=_hog, args=(self.stop,), daemon=True) for _ in range(n)]
+        self.procs = [
+            ctx.Process(target=_hog, args=(self.stop, niceness), daemon=True) for _ in range(n)
+        ]
 
     def __enter__(self):
         for p in self.procs:
@@ -216,6 +226,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--device", default="cpu", help="cpu or cuda (cuda: skipped without GPU)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--loaded-crops", type=int, default=4, help="0 skips the loaded mode")
+    p.add_argument("--hog-nice", type=int, default=0,
+                   help="nice increment of the loaded mode's two spinning processes (0: they "
+                        "compete at the estimator's priority; 19: idle time only)")
     p.add_argument("--inter-op", action="store_true")
     p.add_argument("--inter-op-crops", type=int, default=4, help="crops of the inter-op frame")
     p.add_argument("--no-render", action="store_true", help="point z-buffer instead of GL")
@@ -305,15 +318,15 @@ def main(argv: list[str] | None = None) -> dict:
         rng = np.random.default_rng(args.seed + 99)
         crops = [scene.crop(rng, **CONDITIONS["sharp"]["crop"]) for _ in range(args.loaded_crops)]
         est = PoseEstimator(configs["default"], device=device)
-        with CpuHog(2):
+        with CpuHog(2, args.hog_nice):
             la = os.getloadavg()[0]
             rows = _evaluate(est, crops, scene, None, args.seed, "cpu")
             la = max(la, os.getloadavg()[0])
         s = _summary(rows)
         out["median_total_loaded_s"] = s["median_total_s"]
-        out["loaded"] = {**s, "load_average": la}
-        print(f"loaded (2 spinning workers beside it, load {la:.2f}): median "
-              f"{s['median_total_s']:.2f} s per crop (cpu {s['median_cpu_s']:.2f} s), "
+        out["loaded"] = {**s, "load_average": la, "hog_nice": args.hog_nice}
+        print(f"loaded (2 spinning workers at nice {args.hog_nice} beside it, load {la:.2f}): "
+              f"median {s['median_total_s']:.2f} s per crop (cpu {s['median_cpu_s']:.2f} s), "
               f"recall {s['recall']:.2f}")  # fmt: skip
     if args.inter_op and "default" in configs:
         scene = scenes.get(("mug", "poisson", "fourier")) or _Object(
