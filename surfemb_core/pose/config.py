@@ -51,9 +51,10 @@ class EstimatorConfig:
         hypothesis_batch: hypotheses whose ``s_C`` is computed per chunk, in order of their
             upper bound (the z-buffers take ``scoring.ZBUFFER_CHUNK`` at a time).
         score_all: compute ``s_C`` for every hypothesis. When False (default) hypotheses are
-            scored in order of their upper bound ``s_M / log 2`` (``s_C <= 0``) and the rest is
-            skipped once no later one can beat the best total score: the same best hypothesis,
-            but skipped ones carry ``score = corr_score = NaN``.
+            scored in order of an upper bound of their total (``s_M / log 2`` plus the mean of
+            per-pixel bounds of ``log p(c | u)`` over the pixels they cover, ``/ log |S|``) and
+            the rest is skipped once no later one can beat the best total score: the same best
+            hypothesis, but skipped ones carry ``score = corr_score = NaN``.
         exact_background_normalisers: compute the softmax normaliser of pixels outside the
             sampled region (mask probability < ``min_mask_prob``) over all keys when a
             scored hypothesis covers them. When False (default) it is estimated from

@@ -11,8 +11,9 @@ from __future__ import annotations
 import torch
 
 BLOCK = 64  # keys per sampling block
-# Logits relative to a pixel's reference are clamped here before ``exp``: torch's vectorised
-# ``exp`` takes a scalar slow path (measured 40-60x slower) for arguments below about -88, and
+# Logits relative to a pixel's reference are clamped here (in nats; the tiles use it in bits)
+# before the exponential: torch's vectorised ``exp`` / ``exp2`` take a scalar slow path
+# (measured 40-60x slower) for results below float32's normal range (about e^-88), and
 # sharp distributions put most keys there. exp(-58) = 6e-26 per key (x 75,000 keys) is far
 # below float32 resolution of a sum that is >= 1, and 1.5 x -58 stays above -88.
 EXP_FLOOR = -58.0
