@@ -94,8 +94,8 @@ class ZPoints:
 
     Attributes:
         homog: (n, 4) points with a 1 appended, mm.
-        centre: (3,) centre of their bounding sphere (the mean), mm.
-        radius: bounding-sphere radius about ``centre``, mm.
+        centre: (3,) their mean, the centre of a sphere that contains them, mm.
+        radius: radius of that sphere, mm.
     """
 
     homog: torch.Tensor
