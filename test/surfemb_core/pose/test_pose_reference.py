@@ -323,8 +323,9 @@ def test_only_correct_scoring_picks_the_right_rotation_of_a_sphere():
 
     ``s_M`` cannot tell the rotations apart (it prefers the hypotheses whose translation fits
     best, which correlates with the rotation only loosely); ``s_C`` can. Over 16 crops the best
-    total score must be the right rotation (within 15 degrees) at least 7 times, while the
-    best mask score alone is right at most 4 times (measured 7 and 4).
+    total score must be the right rotation (within 15 degrees) at least 13 times, and at least
+    3 times more often than the best mask score alone (measured 15 and 10, 14 and 9, 16 and 11
+    with the crop seeds 5, 6, 7: the mask alone is right only by the translation's luck).
     """
     radius = 50.0
     surface = sphere_surface(3_000, radius, KEY_FN)
