@@ -23,7 +23,10 @@ class EstimatorConfig:
         sampling_chunk: correspondence sets are drawn (and solved, pruned) this many at a
             time, stopping once ``max_scored`` have survived or ``n_samples`` were drawn: the
             scored hypotheses are still the first survivors in draw order, without solving sets
-            that could never be scored. 0 draws all ``n_samples`` at once.
+            that could never be scored. 0 draws all ``n_samples`` at once. It is also the
+            period of the ``stop_support`` check: 1,000 (default) lets easy crops stop after
+            about 250 hypotheses instead of 650 (measured: -25 % CPU per sharp crop, the same
+            recall over the benchmark family).
         stop_support: adaptive termination (RANSAC-style): after each sampling chunk the
             hypotheses so far are scored, and drawing stops once the best one has at least
             this many hypotheses in its basin (``distinct_angle_deg``,
@@ -103,13 +106,19 @@ class EstimatorConfig:
             ones (each ``refine_explore_rounds`` times with ``refine_explore_points`` points),
             keep the best by ``refine_select``, then refine the winner once more with the
             visible surface re-selected and ``refine_max_points`` points. 1 (default): only
-            the best hypothesis is refined, once (as the authors). Measured on the benchmark
+            the best hypothesis is explored and polished. Measured on the benchmark
             family (3 crops per condition, load 8-15): top 3 gave the same recall overall
             (9.7 against 10.0 summed over 12 conditions) at about 20 % more CPU time, better
             on the overlapping-parts and confident-mask conditions, worse on the symmetric can
             (the re-scored criterion cannot rank poses of a rotationally symmetric object).
-        refine_explore_rounds: refinements of each candidate in the exploration (each
-            re-selects the visible surface at the previous result).
+        refine_explore_rounds: refinements of each candidate before the final one, each
+            re-selecting the visible surface at the previous result (the paper's known
+            failure: the surface visible at a wrong initial pose keeps pulling towards it).
+            0 with ``refine_top_k=1`` is the authors' single refinement. Default 3, measured
+            on the benchmark family (10 crops per condition, docs/python_api.md): soft
+            distributions recall 0.6-0.7 -> 1.0, the symmetric can 0.8 -> 0.9, the held-out
+            mix and the confident-mask occlusion 0.9 -> 1.0; refined from the truth, a soft
+            crop's single refinement stops 0.1-0.15 d off where three rounds reach 0.04-0.09.
         refine_explore_points: visible surface points per exploration refinement.
         refine_explore_iter: BFGS iteration limit of an exploration refinement (it only has
             to reach its basin; the final refinement of the winner starts from the
@@ -137,7 +146,7 @@ class EstimatorConfig:
     gamma: float = 1.5
     n_samples: int = 10_000
     max_scored: int = 1_000
-    sampling_chunk: int = 2_500
+    sampling_chunk: int = 1_000
     stop_support: int = 10
     downsample: int = 3
     mask_max_pool: int = 3
@@ -168,9 +177,9 @@ class EstimatorConfig:
     span_of_mask: bool = True
     small_object_window: bool = True
     refine_top_k: int = 1
-    refine_explore_rounds: int = 1
+    refine_explore_rounds: int = 3
     refine_explore_points: int = 1_500
-    refine_explore_iter: int = 15
+    refine_explore_iter: int = 30
     refine_select: str = "score"
     distinct_angle_deg: float = 15.0
     distinct_translation: float = 0.1
@@ -211,7 +220,6 @@ class EstimatorConfig:
             "chunk_pixels",
             "chunk_keys",
             "refine_top_k",
-            "refine_explore_rounds",
             "refine_explore_points",
             "refine_explore_iter",
             "prior_n_samples",
@@ -222,6 +230,8 @@ class EstimatorConfig:
                 raise bad(name, "must be >= 1")
         if self.stop_support < 0:
             raise bad("stop_support", "must be >= 0")
+        if self.refine_explore_rounds < 0:
+            raise bad("refine_explore_rounds", "must be >= 0")
         if self.sampling_chunk < 0:
             raise bad("sampling_chunk", "must be >= 0")
         if self.num_threads < 0:
@@ -267,13 +277,13 @@ class EstimatorConfig:
         """The authors' configuration of the method (benchmark reference).
 
         Every hypothesis scored (``score_all``), all keys, the span rule on the crop side,
-        one refinement of the best hypothesis. The speed-only choices of this
+        one refinement of the best hypothesis (no exploration rounds). The speed-only choices of this
         implementation (tiling, point subset in scoring) are kept: they do not change what
         is computed beyond float rounding and the scoring subset.
         """
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
-            refine_top_k=1, refine_outlier=0.0, stop_support=0,
+            refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, stop_support=0,
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

@@ -189,11 +189,17 @@ class _Scorer:
             min(M, max(cfg.min_score_points, math.ceil(cfg.score_points_per_pixel * 2 * area)))
         )
         dev = pc.points.device
-        if n_dec < M:
-            sub = torch.randperm(M, generator=generator, device=generator.device)[:n_dec]
+        # with a hypothesis key subset the scoring points are drawn from it, so that the
+        # sampling blocks (over the subset) bound every scoring key (_corr_upper_bounds)
+        pool = M if pc.hsub is None else pc.hsub.numel()
+        n_dec = min(n_dec, pool)
+        if n_dec < pool:
+            sub = torch.randperm(pool, generator=generator, device=generator.device)[:n_dec]
             sub = sub.to(dev)
         else:
-            sub = torch.arange(M, device=dev)
+            sub = torch.arange(pool, device=dev)
+        if pc.hsub is not None:
+            sub = pc.hsub[sub]
         self.pts_dec = pc.points[sub]
         self.keys_score = torch.cat([pc.keys[sub], pc.keys.new_ones(n_dec, 1)], dim=1)
         self.K_ds_f = torch.from_numpy(pc.K_ds).to(dev).float()
@@ -360,20 +366,21 @@ class _Pool:
 
 def _corr_upper_bounds(
     pc: _Prepared, lse_c: torch.Tensor, block_log: torch.Tensor, cfg: EstimatorConfig
-) -> torch.Tensor | None:
+) -> torch.Tensor:
     """Per-pixel upper bound (h, w) of the max-pooled ``log p(c_u | u)`` that ``s_C`` averages.
 
     No key's sharpened mass ``exp(gamma q.k)`` exceeds that of its block, so
     ``max_c q.k <= max_B block_log / gamma`` (nats; at most ``log(64) / gamma`` too high) and
     ``log p(c | u) <= max_B block_log / gamma - lse``; then max-pooled like the scores. Pixels
-    without normalisers (outside the sampled region) get 0, the trivial bound. None when the
-    blocks cover a key subset only (``hypothesis_keys``): the scoring keys are not all in it.
+    without normalisers (outside the sampled region) get 0, the trivial bound. When the
+    blocks cover a key subset only (``hypothesis_keys``), the scoring points are drawn from
+    that subset (:class:`_Scorer`) and the normalisers are the subset's plus ``lse_corr``.
     """
-    if pc.hsub is not None:
-        return None
     ub = torch.zeros(pc.h * pc.w, device=lse_c.device)
     # 1e-3 nats of margin for float32 rounding between this and the scoring's dot products
-    ub[pc.cand] = (block_log.amax(dim=1) / cfg.gamma - lse_c + 1e-3).clamp_max_(0.0)
+    ub[pc.cand] = (
+        block_log.amax(dim=1) / cfg.gamma - (lse_c + pc.lse_corr) + 1e-3
+    ).clamp_max_(0.0)
     ub = ub.view(1, 1, pc.h, pc.w)
     pool = cfg.mask_max_pool
     if pool > 1:
@@ -878,7 +885,7 @@ class PoseEstimator:
         R, t = hyps.R_cam_obj[0].copy(), hyps.t_cam_obj[0].copy()
         chosen, ll0 = 0, None
         cand_out: list[tuple[int, Pose, float]] = []
-        if cfg.refine_top_k > 1:
+        if cfg.refine_top_k > 1 or cfg.refine_explore_rounds > 0:
             top = distinct_top(
                 hyps, cfg.refine_top_k, cfg.distinct_angle_deg,
                 cfg.distinct_translation * diameter,
@@ -898,12 +905,15 @@ class PoseEstimator:
                 lls.append(ll_i)
                 firsts.append(first)
                 hess.append(info.get("hess_inv"))
-            if cfg.refine_select == "score":
+            if len(top) == 1:  # rounds of the best hypothesis alone: nothing to select
+                vals = np.zeros(1)
+            elif cfg.refine_select == "score":
                 vals = scorer.rescore(np.stack([p[0] for p in poses]),
                                       np.stack([p[1] for p in poses]))  # fmt: skip
             else:
                 vals = np.asarray(lls, dtype=np.float64)
-            cand_out = [(i, Pose(*p), float(v)) for i, p, v in zip(top, poses, vals)]
+            if len(top) > 1:
+                cand_out = [(i, Pose(*p), float(v)) for i, p, v in zip(top, poses, vals)]
             j = int(np.argmax(np.where(np.isfinite(vals), vals, -np.inf)))
             chosen = top[j]
             R, t = poses[j]

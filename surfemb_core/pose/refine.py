@@ -78,6 +78,51 @@ class RefineProblem:
     outlier: float = 0.0
     n_keys: int = 1
 
+    def __post_init__(self) -> None:
+        # On the CPU the objective runs in NumPy on views of the same memory: its arrays are
+        # a few thousand elements, where torch's per-operation overhead dominated (measured
+        # 2.2 ms against 0.6 ms per evaluation at 5,000 points, one thread).
+        arrays = None
+        if self.y.device.type == "cpu":
+            arrays = (
+                self.y.double().numpy(), self.centroid.double().numpy(),
+                self.keys.contiguous().numpy(), self.image.contiguous().numpy(),
+            )  # fmt: skip
+        object.__setattr__(self, "_np", arrays)
+
+    def _forward_np(self, theta: np.ndarray):
+        """:meth:`_forward` in NumPy (CPU): f (n,), a (n, 3), gX (n, 3) float64 arrays."""
+        y, centroid, keys, image = self._np
+        R = rodrigues(theta[:3] / self.scale)
+        a = y @ R.T
+        X = a + (centroid + theta[3:])
+        K = self.K
+        iz = 1.0 / np.maximum(X[:, 2], 1e-6)
+        ex = (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) * iz  # px - cx
+        ey = (K[1, 1] * iz) * X[:, 1]  # py - cy
+        px = ex + K[0, 2]
+        py = ey + K[1, 2]
+        pxc = np.clip(px, 0, self.w - 1 - 1e-6)
+        pyc = np.clip(py, 0, self.h - 1 - 1e-6)
+        x0 = np.floor(pxc)
+        y0 = np.floor(pyc)
+        ax = pxc - x0
+        ay = pyc - y0
+        i00 = (y0 * self.w + x0).astype(np.intp)
+        blk = np.take(image, i00, axis=0)  # (n, 4, E + 1)
+        v = np.einsum("nke,ne->nk", blk, keys).astype(np.float64)
+        v00, v10, v01, v11 = v.T
+        dx, dy = v10 - v00, v01 - v00
+        dxy = v11 - v10 - dy
+        f = v00 + ax * dx + ay * (dy + ax * dxy)
+        dfx = (dx + ay * dxy) * (px == pxc)
+        dfy = (dy + ax * dxy) * (py == pyc)
+        gX = np.empty_like(a)
+        gX[:, 0] = dfx * (K[0, 0] * iz)
+        gX[:, 1] = (dfx * K[0, 1] + dfy * K[1, 1]) * iz
+        gX[:, 2] = -(dfx * ex + dfy * ey) * iz
+        return f, a, gX
+
     def _forward(self, theta: np.ndarray):
         """Per-point log-likelihood f (n,), rotated offsets a (n, 3), df/dX (n, 3)."""
         om = theta[:3] / self.scale
@@ -119,6 +164,8 @@ class RefineProblem:
 
     def objective(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """Negative mean log-likelihood and its gradient w.r.t. the 6 parameters."""
+        if self._np is not None:
+            return self._objective_np(theta)
         f, a, gX = self._forward(theta)
         n = f.shape[0]
         if self.outlier > 0:
@@ -131,6 +178,24 @@ class RefineProblem:
         Mx = (a.T @ gX).cpu().numpy()  # sum_i a_i gX_i^T: its antisymmetric part is the
         g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
         g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale  # sum of a_i x gX_i
+        value = -float(f.sum()) / n
+        grad = -np.concatenate([g_w, g_t]) / n
+        return value, grad
+
+    def _objective_np(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`objective` in NumPy (CPU)."""
+        f, a, gX = self._forward_np(theta)
+        n = f.shape[0]
+        if self.outlier > 0:
+            lin = f + math.log1p(-self.outlier)
+            lout = math.log(self.outlier / self.n_keys)
+            wgt = 1.0 / (1.0 + np.exp(lout - lin))  # d f_robust / d f
+            f = np.logaddexp(lin, lout)
+            gX = gX * wgt[:, None]
+        g_t = gX.sum(axis=0)
+        Mx = a.T @ gX
+        g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
+        g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale
         value = -float(f.sum()) / n
         grad = -np.concatenate([g_w, g_t]) / n
         return value, grad
@@ -359,7 +424,7 @@ def refine_pose(
             log-likelihoods are those of the objective used.
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
-    re-selects it (``EstimatorConfig.refine_rounds``).
+    re-selects it (``EstimatorConfig.refine_explore_rounds``).
 
     Returns:
         (R, t, ll_before, ll_after) with the mean log-likelihoods in nats, or None when no

@@ -248,7 +248,8 @@ def test_covariance_is_larger_for_a_blurred_oracle(frame, monkeypatch):
 
     monkeypatch.setattr(uncertainty, "pose_covariance", spy)
     cfg = PipelineConfig(crop_res=64, top_k=0, covariance=True)
-    params = PipelineParams(pipeline=cfg, estimator=CHEAP)
+    # one refinement (no exploration rounds): the covariance is compared at comparable poses
+    params = PipelineParams(pipeline=cfg, estimator=replace(CHEAP, refine_explore_rounds=0))
     kw = dict(truth=TRUTH, n_surface_samples=1500, n_render_points=15000)
     runs = []
     for qs in (20.0, 5.0):  # sharp, blurred

@@ -369,21 +369,28 @@ def test_zbuffer_matches_naive():
     assert float((fast == idx).float().mean()) > 0.999  # ties of 15-bit depth steps aside
 
 
-@pytest.mark.parametrize("outlier", [0.0, 0.1])
-def test_refinement_gradient_matches_finite_differences(mug, outlier):
+def _refine_problem(outlier: float, dtype=torch.float64):
     from surfemb_core.pose.refine import RefineProblem
 
     g = torch.Generator().manual_seed(0)
     h = w = 40
     e = 4
-    img = torch.randn(h * w, 4, e + 1, generator=g, dtype=torch.float64)
+    img = torch.randn(h * w, 4, e + 1, generator=g, dtype=torch.float64).to(dtype)
     y = torch.randn(50, 3, generator=g, dtype=torch.float64) * 10
-    prob = RefineProblem(
+    return RefineProblem(
         y=y, centroid=torch.tensor([0.0, 0.0, 400.0], dtype=torch.float64),
-        keys=torch.randn(50, e + 1, generator=g, dtype=torch.float64), image=img,
+        keys=torch.randn(50, e + 1, generator=g, dtype=torch.float64).to(dtype), image=img,
         K=np.array([[200.0, 0, 19.5], [0, 200, 19.5], [0, 0, 1]]), h=h, w=w, scale=30.0,
         outlier=outlier, n_keys=3,
     )  # fmt: skip
+
+
+@pytest.mark.parametrize("path", ["numpy", "torch"])
+@pytest.mark.parametrize("outlier", [0.0, 0.1])
+def test_refinement_gradient_matches_finite_differences(mug, outlier, path):
+    prob = _refine_problem(outlier)
+    if path == "torch":  # the path CUDA tensors take
+        object.__setattr__(prob, "_np", None)
     theta = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 1.0])
     f, grad = prob.objective(theta)
     num = np.zeros(6)
@@ -392,6 +399,23 @@ def test_refinement_gradient_matches_finite_differences(mug, outlier):
         d[k] = 1e-6
         num[k] = (prob.objective(theta + d)[0] - prob.objective(theta - d)[0]) / 2e-6
     np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("outlier", [0.0, 0.1])
+def test_refinement_objective_numpy_equals_torch(outlier):
+    """The CPU (NumPy) objective and the torch one (CUDA's) agree, float32 data as in use."""
+    prob = _refine_problem(outlier, torch.float32)
+    assert prob._np is not None
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        theta = rng.normal(size=6) * np.array([0.5, 0.5, 0.5, 2.0, 2.0, 20.0])
+        f_np, g_np = prob.objective(theta)
+        arrays = prob._np
+        object.__setattr__(prob, "_np", None)
+        f_t, g_t = prob.objective(theta)
+        object.__setattr__(prob, "_np", arrays)
+        np.testing.assert_allclose(f_np, f_t, rtol=1e-6)
+        np.testing.assert_allclose(g_np, g_t, rtol=1e-5, atol=1e-9)
 
 
 def test_defaults_full_size(objects):

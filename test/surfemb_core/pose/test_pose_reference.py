@@ -408,3 +408,58 @@ def test_corr_upper_bound_is_the_block_bound_and_bounds_every_s_c():
             assert h.corr_score[i] <= ub.reshape(-1)[cov].mean() + 1e-6
             checked += 1
     assert checked >= 20
+
+
+def test_corr_upper_bound_holds_with_a_hypothesis_key_subset():
+    """With ``hypothesis_keys`` the scoring points are drawn from the subset the sampling
+    blocks cover, so the block bound (with the subset's normaliser correction) still bounds
+    every hypothesis' ``s_C`` and skipping hypotheses by it picks the same best one."""
+    from surfemb_core.pose.distributions import BLOCK
+    from surfemb_core.pose.estimator import _corr_upper_bounds, _Scorer
+
+    rng = np.random.default_rng(14)
+    surface = sphere_surface(10 * BLOCK, 40.0, KEY_FN)
+    obs, _ = sphere_crop(
+        rng, res=6, f=25.0, z=500.0, radius=40.0, key_fn=KEY_FN, query_scale=6.0, noise=0.3,
+        blur_px=0.0, mask_logit=5.0, mask_blur_px=0.8,
+    )  # fmt: skip
+    kw = dict(downsample=1, n_samples=3_000, max_scored=60, refine=False,
+              hypothesis_keys=5 * BLOCK, min_score_points=200, score_points_per_pixel=20.0)
+    cfg = EstimatorConfig(score_all=True, **kw)
+    est = PoseEstimator(cfg)
+    pc = est._prepare(obs, surface)
+    assert pc.hsub is not None
+    lse_c, block_log = normalisers(pc.q_ds.reshape(-1, 12)[pc.cand], pc.keys_aug, cfg.gamma)
+    ub = _corr_upper_bounds(pc, lse_c, block_log, cfg)
+    # brute force: blocks of the subset's keys, the subset's normaliser scaled by M / m
+    q = np.asarray(obs.queries, dtype=np.float64).reshape(36, -1)
+    logits = q @ np.asarray(surface.keys, dtype=np.float64)[pc.hsub.numpy()].T  # (36, 320)
+    block = np.log(np.exp(GAMMA * logits.reshape(36, 5, BLOCK)).sum(axis=2))
+    lse_sub = np.log(np.exp(logits).sum(axis=1)) + math.log(10 / 5)
+    cand = np.zeros(36, dtype=bool)
+    cand[pc.cand.numpy()] = True
+    per_pixel = np.where(cand, np.minimum(0.0, block.max(axis=1) / GAMMA - lse_sub + 1e-3), 0)
+    img = per_pixel.reshape(6, 6)
+    pooled = np.array(
+        [[img[max(0, v - 1) : v + 2, max(0, u - 1) : u + 2].max() for u in range(6)]
+         for v in range(6)]
+    )  # fmt: skip
+    np.testing.assert_allclose(ub.double().numpy(), pooled, atol=1e-4)
+    lse = torch.full((36,), math.nan)
+    lse[pc.cand] = lse_c + pc.lse_corr
+    scorer = _Scorer(est, pc, lse, torch.Generator().manual_seed(0), ub)
+    subset = {tuple(p) for p in pc.points[pc.hsub].tolist()}
+    assert all(tuple(p) in subset for p in scorer.pts_dec.tolist())
+    res = est.estimate(obs, surface, torch.Generator().manual_seed(0))
+    h = res.hypotheses
+    idx, _, covered, c_ub = scorer.zbuffers(
+        torch.as_tensor(h.R_cam_obj).float(), torch.as_tensor(h.t_cam_obj).float()
+    )
+    s_c = scorer.corr(idx)
+    assert int(covered.sum()) >= 20
+    assert bool((s_c[covered] <= c_ub[covered] + 1e-6).all())
+    fast = PoseEstimator(EstimatorConfig(score_all=False, **kw)).estimate(
+        obs, surface, torch.Generator().manual_seed(0)
+    )
+    np.testing.assert_allclose(fast.hypotheses.R_cam_obj[0], h.R_cam_obj[0])
+    assert fast.score == pytest.approx(res.score, abs=1e-6)
