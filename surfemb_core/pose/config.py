@@ -277,9 +277,9 @@ class EstimatorConfig:
         """The authors' configuration of the method (benchmark reference).
 
         Every hypothesis scored (``score_all``), all keys, the span rule on the crop side,
-        one refinement of the best hypothesis (no exploration rounds). The speed-only choices of this
-        implementation (tiling, point subset in scoring) are kept: they do not change what
-        is computed beyond float rounding and the scoring subset.
+        one refinement of the best hypothesis (no exploration rounds). The speed-only
+        choices of this implementation (tiling, point subset in scoring) are kept: they do
+        not change what is computed beyond float rounding and the scoring subset.
         """
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
