@@ -26,7 +26,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -40,7 +40,14 @@ from surfemb_core.geometry.rotations import rotation_angle
 from surfemb_core.pose.config import EstimatorConfig
 from surfemb_core.pose.depth import adjust_depth
 from surfemb_core.pose.distributions import augment_keys, normalisers
-from surfemb_core.pose.hypotheses import Candidates, CorrespondenceSampler, make_hypotheses
+from surfemb_core.pose.hypotheses import (
+    Candidates,
+    CorrespondenceSampler,
+    P3PRequest,
+    p3p_request,
+    prune_solutions,
+)
+from surfemb_core.pose.p3p import p4p_select
 from surfemb_core.pose.refine import refine_pose, refinement_image
 from surfemb_core.pose.scoring import (
     ZBUFFER_CHUNK,
@@ -523,8 +530,11 @@ class PoseEstimator:
 
         The softmax normalisers of all crops that share a surface object are computed in one
         tiled pass (each crop's pixels start a new tile, so every crop's values are those of
-        :meth:`estimate`); the other stages run per crop, in ``config.batch_workers`` worker
-        threads when > 1. Each result equals ``estimate(observations[i], surfaces[i],
+        :meth:`estimate`). With ``config.batch_workers`` = 1 the crops then run in lockstep
+        and each round of sampling chunks is solved by one batched P3P call over all crops
+        still sampling; with more workers the other stages run per crop in worker threads.
+        Scoring and refinement stay per crop (their images differ in size and intrinsics).
+        Each result equals ``estimate(observations[i], surfaces[i],
         crop_generators(generator, n)[i], priors[i])`` bit for bit (on CPU; tested).
 
         Args:
@@ -589,7 +599,16 @@ class PoseEstimator:
             if cfg.batch_workers > 1 and n > 1:
                 with ThreadPoolExecutor(min(cfg.batch_workers, n)) as pool:
                     return list(pool.map(finish, range(n)))
-            return [finish(i) for i in range(n)]
+            # one thread: the crops in lockstep, P3P batched across them
+            ok = [i for i in range(n) if isinstance(preps[i], _Prepared)]
+            done = self._finish_lockstep(
+                [preps[i] for i in ok], [norms[i] for i in ok], [gens[i] for i in ok],
+                [plist[i] for i in ok],
+            )  # fmt: skip
+            results: list[PoseEstimate] = list(preps)  # failures stay as they are
+            for i, r in zip(ok, done):
+                results[i] = r
+            return results
 
     # ------------------------------------------------------------------ stages
     def _prepare(self, obs: CropObservation, surface: ObjectSurface) -> _Prepared | PoseEstimate:
@@ -695,6 +714,69 @@ class PoseEstimator:
         generator: torch.Generator | None,
         priors: list[Pose],
     ) -> PoseEstimate:
+        """The stages after the normalisers for one crop, P3P solved here."""
+        steps = self._finish_steps(pc, lse_c, block_log, generator, priors)
+        try:
+            req = next(steps)
+            while True:
+                req = steps.send(p4p_select(req.bearings, req.obj_pts))
+        except StopIteration as done:
+            return done.value
+
+    def _finish_lockstep(
+        self,
+        preps: list[_Prepared],
+        norms: list[tuple[torch.Tensor, torch.Tensor]],
+        generators: list[torch.Generator],
+        priors: list[list[Pose]],
+    ) -> list[PoseEstimate]:
+        """:meth:`_finish` of several crops in lockstep: each round's P3P requests of all
+        crops still sampling are solved in one batched call (one set of kernels instead of
+        one per crop); every crop's result equals its own :meth:`_finish` (P3P is row-wise).
+        The shared P3P time is booked to the crops in proportion to their sets."""
+        steps = [
+            self._finish_steps(pc, *nm, g, pr)
+            for pc, nm, g, pr in zip(preps, norms, generators, priors)
+        ]
+        out: list[PoseEstimate | None] = [None] * len(steps)
+        pending: dict[int, P3PRequest] = {}
+
+        def advance(i: int, value) -> None:
+            try:
+                pending[i] = steps[i].send(value)
+            except StopIteration as done:
+                out[i] = done.value
+
+        for i in range(len(steps)):
+            advance(i, None)
+        while pending:
+            ids = list(pending)
+            reqs = [pending.pop(i) for i in ids]
+            sizes = [int(r.bearings.shape[0]) for r in reqs]
+            t0, c0 = time.perf_counter(), time.process_time()
+            R, t, valid = p4p_select(
+                torch.cat([r.bearings for r in reqs]), torch.cat([r.obj_pts for r in reqs])
+            )
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            total = max(1, sum(sizes))
+            parts = zip(R.split(sizes), t.split(sizes), valid.split(sizes))
+            for i, n, sol in zip(ids, sizes, parts):
+                preps[i].timer.add("p3p", wall * n / total, cpu * n / total)
+                advance(i, sol)
+        return out  # type: ignore[return-value]
+
+    def _finish_steps(
+        self,
+        pc: _Prepared,
+        lse_c: torch.Tensor,
+        block_log: torch.Tensor,
+        generator: torch.Generator | None,
+        priors: list[Pose],
+    ) -> Generator[P3PRequest, tuple[torch.Tensor, torch.Tensor, torch.Tensor], PoseEstimate]:
+        """:meth:`_finish` as a generator: yields each sampling chunk's P3P request, takes
+        ``p4p_select``'s (R, t, valid) of it, returns the estimate."""
         cfg = self.config
         timer = pc.timer
         dev = self.device
@@ -749,8 +831,11 @@ class PoseEstimator:
             obj_pts = pts_h[pts].double().view(k, 4, 3)
             obj_nrm = nrm_h[pts].double().view(k, 4, 3)
             timer.lap("sampling")
-            part = make_hypotheses(
-                xy, obj_pts, obj_nrm, K_ds_t, pc.depth_side, diameter, cfg, span_side,
+            req = p3p_request(xy, obj_pts, obj_nrm, K_ds_t, pc.depth_side, cfg, span_side)
+            timer.lap("p3p")
+            R_s, t_s, valid_s = yield req  # P3P by the driver (estimate_batch: all crops)
+            part = prune_solutions(
+                req, R_s, t_s, valid_s, K_ds_t, pc.depth_side, diameter, cfg,
                 max_scored - survived,
             )  # fmt: skip
             pending.append((part.R, part.t))

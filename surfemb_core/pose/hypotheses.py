@@ -84,48 +84,66 @@ class CorrespondenceSampler:
         return rows, pts
 
 
-def make_hypotheses(
+@dataclass(frozen=True)
+class P3PRequest:
+    """Correspondence sets that passed the span rule, ready for P3P (internal stage boundary).
+
+    Attributes:
+        bearings: (n, 4, 3) float64 camera-frame bearing vectors.
+        obj_pts: (n, 4, 3) float64 object points, mm.
+        obj_normals: (n, 4, 3) float64 object normals.
+        n_drawn: sets drawn (before the span rule).
+        n_span: sets removed by the span rule.
+    """
+
+    bearings: torch.Tensor
+    obj_pts: torch.Tensor
+    obj_normals: torch.Tensor
+    n_drawn: int
+    n_span: int
+
+
+def p3p_request(
     pix_xy: torch.Tensor,
     obj_pts: torch.Tensor,
     obj_normals: torch.Tensor,
     K: torch.Tensor,
     side: int,
-    diameter: float,
     cfg: EstimatorConfig,
     span_side: float | None = None,
-    max_scored: int | None = None,
-) -> Candidates:
-    """P3P (fourth point disambiguates) and the three pruning rules of SPEC section 4.
+) -> P3PRequest:
+    """The span rule (SPEC section 4) and the bearings of the surviving sets.
 
-    Args:
-        pix_xy: (N, 4, 2) float64 image points (downsampled crop pixels).
-        obj_pts: (N, 4, 3) float64 object points, mm.
-        obj_normals: (N, 4, 3) float64 object normals.
-        K: (3, 3) float64 downsampled intrinsics (tensor, same device).
-        side: downsampled crop side, pixels (depth rule).
-        diameter: object diameter, mm.
-        cfg: estimator settings.
-        span_side: the length the span rule is relative to (default ``side``; the estimator
-            passes the extent of the sampled mask region when ``cfg.span_of_mask``).
-        max_scored: keep at most this many survivors (default ``cfg.max_scored``).
-
-    Returns:
-        The survivors in draw order, at most ``max_scored``.
+    Args: see :func:`make_hypotheses`.
     """
     n = pix_xy.shape[0]
-    pruned: dict[str, int] = {}
     # Rule 1: the three P3P image points must be spread out.
     d01 = (pix_xy[:, 0] - pix_xy[:, 1]).norm(dim=-1)
     d02 = (pix_xy[:, 0] - pix_xy[:, 2]).norm(dim=-1)
     d12 = (pix_xy[:, 1] - pix_xy[:, 2]).norm(dim=-1)
     span_side = side if span_side is None else span_side
     keep = torch.minimum(torch.minimum(d01, d02), d12) >= cfg.min_span * span_side
-    pruned["span"] = int(n - keep.sum())
     pix_xy, obj_pts, obj_normals = pix_xy[keep], obj_pts[keep], obj_normals[keep]
     homog = torch.cat([pix_xy, torch.ones_like(pix_xy[..., :1])], dim=-1)
     bearings = homog @ torch.linalg.inv(K).T
-    R, t, valid = p4p_select(bearings, obj_pts)
-    pruned["p3p"] = int((~valid).sum())
+    return P3PRequest(bearings, obj_pts, obj_normals, n, int(n - keep.sum()))
+
+
+def prune_solutions(
+    req: P3PRequest,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    K: torch.Tensor,
+    side: int,
+    diameter: float,
+    cfg: EstimatorConfig,
+    max_scored: int | None = None,
+) -> Candidates:
+    """The depth and facing rules on the P3P solutions ``p4p_select(req.bearings,
+    req.obj_pts)`` (R (n, 3, 3), t (n, 3), valid (n,)); see :func:`make_hypotheses`."""
+    pruned = {"span": req.n_span, "p3p": int((~valid).sum())}
+    obj_pts, obj_normals = req.obj_pts, req.obj_normals
     R, t, obj_pts, obj_normals = R[valid], t[valid], obj_pts[valid], obj_normals[valid]
     # Rule 2: plausible depth.
     f = 0.5 * float(K[0, 0] + K[1, 1])
@@ -145,4 +163,40 @@ def make_hypotheses(
         pruned["facing"] = 0
     n_survived = int(R.shape[0])
     cap = cfg.max_scored if max_scored is None else max_scored
-    return Candidates(R[:cap], t[:cap], n, pruned, n_survived)
+    return Candidates(R[:cap], t[:cap], req.n_drawn, pruned, n_survived)
+
+
+def make_hypotheses(
+    pix_xy: torch.Tensor,
+    obj_pts: torch.Tensor,
+    obj_normals: torch.Tensor,
+    K: torch.Tensor,
+    side: int,
+    diameter: float,
+    cfg: EstimatorConfig,
+    span_side: float | None = None,
+    max_scored: int | None = None,
+) -> Candidates:
+    """P3P (fourth point disambiguates) and the three pruning rules of SPEC section 4.
+
+    :func:`p3p_request`, :func:`surfemb_core.pose.p3p.p4p_select`, :func:`prune_solutions`
+    (``PoseEstimator.estimate_batch`` solves the requests of several crops in one call).
+
+    Args:
+        pix_xy: (N, 4, 2) float64 image points (downsampled crop pixels).
+        obj_pts: (N, 4, 3) float64 object points, mm.
+        obj_normals: (N, 4, 3) float64 object normals.
+        K: (3, 3) float64 downsampled intrinsics (tensor, same device).
+        side: downsampled crop side, pixels (depth rule).
+        diameter: object diameter, mm.
+        cfg: estimator settings.
+        span_side: the length the span rule is relative to (default ``side``; the estimator
+            passes the extent of the sampled mask region when ``cfg.span_of_mask``).
+        max_scored: keep at most this many survivors (default ``cfg.max_scored``).
+
+    Returns:
+        The survivors in draw order, at most ``max_scored``.
+    """
+    req = p3p_request(pix_xy, obj_pts, obj_normals, K, side, cfg, span_side)
+    R, t, valid = p4p_select(req.bearings, req.obj_pts)
+    return prune_solutions(req, R, t, valid, K, side, diameter, cfg, max_scored)

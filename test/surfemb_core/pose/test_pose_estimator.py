@@ -196,18 +196,35 @@ def test_scores_are_consistent_and_sorted(mug):
     assert r2.score == pytest.approx(r.score)
 
 
-def test_estimate_batch_matches_sequential(mug):
-    """Batched normalisers and worker threads leave every crop's result bit-identical."""
+def test_estimate_batch_matches_sequential(mug, monkeypatch):
+    """Batched normalisers, P3P batched across crops in lockstep (one worker) and worker
+    threads leave every crop's result bit-identical; the lockstep makes fewer P3P calls."""
+    from surfemb_core.pose import estimator as estimator_module
+
+    calls = []
+    p4p = estimator_module.p4p_select
+
+    def spy(bearings, points):
+        calls.append(int(bearings.shape[0]))
+        return p4p(bearings, points)
+
+    monkeypatch.setattr(estimator_module, "p4p_select", spy)
     rng = np.random.default_rng(6)
     crops = [mug.crop(rng) for _ in range(3)]
-    cfg = EstimatorConfig(n_samples=500, max_scored=100, refine_max_iter=5, refine_top_k=2)
+    # chunks of 100 sets: the stopping rule ends the crops after different numbers of rounds
+    cfg = EstimatorConfig(n_samples=1_200, max_scored=100, sampling_chunk=100,
+                          refine_max_iter=5, refine_top_k=2)  # fmt: skip
     est = PoseEstimator(cfg)
     gens = crop_generators(torch.Generator().manual_seed(3), 3)
     seq = [est.estimate(c.obs, mug.surface, g) for c, g in zip(crops, gens)]
+    rounds = [r.hypotheses.n_sampled // 100 for r in seq]
+    assert len(calls) == sum(rounds) and len(set(rounds)) > 1, rounds
     for workers in (1, 2):
+        calls.clear()
         bat = PoseEstimator(dataclasses.replace(cfg, batch_workers=workers)).estimate_batch(
             [c.obs for c in crops], [mug.surface] * 3, torch.Generator().manual_seed(3)
         )
+        assert len(calls) == (max(rounds) if workers == 1 else sum(rounds))
         for a, b in zip(seq, bat):
             np.testing.assert_array_equal(a.hypotheses.t_cam_obj, b.hypotheses.t_cam_obj)
             np.testing.assert_array_equal(a.hypotheses.score, b.hypotheses.score)
