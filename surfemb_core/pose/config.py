@@ -139,8 +139,8 @@ class EstimatorConfig:
             cold path got cheaper: measured on the pipeline's tracking test, CPU per frame
             -36 to -54 % against -6 to -27 % with 1,000 / 100, MSSD 0.043 against 0.086 d).
         batch_workers: ``estimate_batch`` runs the per-crop stages of this many crops at once
-            in worker threads (inter-op parallelism; 1 = one after the other). Results do not
-            depend on it.
+            in worker threads (inter-op parallelism); 1 = in one thread, the crops' sampling
+            loops in lockstep with P3P batched across them. Results do not depend on it.
     """
 
     gamma: float = 1.5
