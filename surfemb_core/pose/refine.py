@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.optimize
+import scipy.special
 import torch
 
 from surfemb_core.pose.distributions import augment_keys, normalisers
@@ -81,7 +82,8 @@ class RefineProblem:
     def __post_init__(self) -> None:
         # On the CPU the objective runs in NumPy on views of the same memory: its arrays are
         # a few thousand elements, where torch's per-operation overhead dominated (measured
-        # 2.2 ms against 0.6 ms per evaluation at 5,000 points, one thread).
+        # per evaluation, one thread: 2.1 against 1.5 ms at 5,000 points, 1.0 against 0.6 ms
+        # at 1,500).
         arrays = None
         if self.y.device.type == "cpu":
             arrays = (
@@ -189,7 +191,7 @@ class RefineProblem:
         if self.outlier > 0:
             lin = f + math.log1p(-self.outlier)
             lout = math.log(self.outlier / self.n_keys)
-            wgt = 1.0 / (1.0 + np.exp(lout - lin))  # d f_robust / d f
+            wgt = scipy.special.expit(lin - lout)  # d f_robust / d f
             f = np.logaddexp(lin, lout)
             gX = gX * wgt[:, None]
         g_t = gX.sum(axis=0)
