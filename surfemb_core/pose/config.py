@@ -115,10 +115,11 @@ class EstimatorConfig:
             re-selecting the visible surface at the previous result (the paper's known
             failure: the surface visible at a wrong initial pose keeps pulling towards it).
             0 with ``refine_top_k=1`` is the authors' single refinement. Default 3, measured
-            on the benchmark family (10 crops per condition, docs/python_api.md): soft
-            distributions recall 0.6-0.7 -> 1.0, the symmetric can 0.8 -> 0.9, the held-out
-            mix and the confident-mask occlusion 0.9 -> 1.0; refined from the truth, a soft
-            crop's single refinement stops 0.1-0.15 d off where three rounds reach 0.04-0.09.
+            on the benchmark family (10 crops per condition, seeds 0 and 1,
+            docs/python_api.md): soft distributions recall 0.6 -> 1.0 / 1.0, the symmetric
+            can 0.8 -> 0.9 / 1.0, mean over 12 conditions 0.87 -> 0.90 / 0.92, about 0.15 s
+            more per crop; on soft crops a single refinement stopped 0.12-0.25 d off where
+            repeated rounds from its result reached 0.04-0.09 d.
         refine_explore_points: visible surface points per exploration refinement.
         refine_explore_iter: BFGS iteration limit of an exploration refinement (it only has
             to reach its basin; the final refinement of the winner starts from the
