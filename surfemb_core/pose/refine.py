@@ -21,6 +21,7 @@ import scipy.special
 import torch
 
 from surfemb_core.pose.distributions import augment_keys, normalisers
+from surfemb_core.pose.kernels import refine_sums
 from surfemb_core.pose.scoring import zbuffer
 
 logger = logging.getLogger(__name__)
@@ -91,6 +92,10 @@ class RefineProblem:
                 self.keys.contiguous().numpy(), self.image.contiguous().numpy(),
             )  # fmt: skip
         object.__setattr__(self, "_np", arrays)
+        # the fused per-point loop (kernels.py) where Numba is installed: measured per
+        # evaluation, one thread, against NumPy: see docs/python_api.md
+        kernel = refine_sums if arrays is not None else None
+        object.__setattr__(self, "_kernel", kernel)
 
     def _forward_np(self, theta: np.ndarray):
         """:meth:`_forward` in NumPy (CPU): f (n,), a (n, 3), gX (n, 3) float64 arrays."""
@@ -185,20 +190,32 @@ class RefineProblem:
         return value, grad
 
     def _objective_np(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """:meth:`objective` in NumPy (CPU)."""
-        f, a, gX = self._forward_np(theta)
-        n = f.shape[0]
-        if self.outlier > 0:
-            lin = f + math.log1p(-self.outlier)
-            lout = math.log(self.outlier / self.n_keys)
-            wgt = scipy.special.expit(lin - lout)  # d f_robust / d f
-            f = np.logaddexp(lin, lout)
-            gX = gX * wgt[:, None]
-        g_t = gX.sum(axis=0)
-        Mx = a.T @ gX
+        """:meth:`objective` on the CPU: the compiled kernel, else NumPy."""
+        robust = self.outlier > 0
+        lin_off = math.log1p(-self.outlier) if robust else 0.0
+        lout = math.log(self.outlier / self.n_keys) if robust else 0.0
+        if self._kernel is not None:
+            y, centroid, keys, image = self._np
+            R = rodrigues(theta[:3] / self.scale)
+            fsum, g_t, Mx = self._kernel(
+                R, centroid + theta[3:], y, keys, image, np.asarray(self.K, np.float64),
+                self.h, self.w, robust, lin_off, lout,
+            )  # fmt: skip
+            n = y.shape[0]
+        else:
+            f, a, gX = self._forward_np(theta)
+            n = f.shape[0]
+            if robust:
+                lin = f + lin_off
+                wgt = scipy.special.expit(lin - lout)  # d f_robust / d f
+                f = np.logaddexp(lin, lout)
+                gX = gX * wgt[:, None]
+            fsum = float(f.sum())
+            g_t = gX.sum(axis=0)
+            Mx = a.T @ gX
         g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
         g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale
-        value = -float(f.sum()) / n
+        value = -float(fsum) / n
         grad = -np.concatenate([g_w, g_t]) / n
         return value, grad
 

@@ -402,12 +402,25 @@ def _refine_problem(outlier: float, dtype=torch.float64):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("path", ["numpy", "torch"])
+def _force_path(prob, path: str) -> None:
+    """Select the objective's implementation: the compiled kernel, NumPy, or torch (CUDA's)."""
+    if path == "kernel":
+        from surfemb_core.pose.kernels import HAVE_NUMBA
+
+        if not HAVE_NUMBA:
+            pytest.skip("numba not installed")
+        assert prob._kernel is not None
+    if path in ("numpy", "torch"):
+        object.__setattr__(prob, "_kernel", None)
+    if path == "torch":
+        object.__setattr__(prob, "_np", None)
+
+
+@pytest.mark.parametrize("path", ["kernel", "numpy", "torch"])
 @pytest.mark.parametrize("outlier", [0.0, 0.1])
 def test_refinement_gradient_matches_finite_differences(mug, outlier, path):
     prob = _refine_problem(outlier)
-    if path == "torch":  # the path CUDA tensors take
-        object.__setattr__(prob, "_np", None)
+    _force_path(prob, path)
     theta = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 1.0])
     f, grad = prob.objective(theta)
     num = np.zeros(6)
@@ -418,21 +431,30 @@ def test_refinement_gradient_matches_finite_differences(mug, outlier, path):
     np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.parametrize("path", ["kernel", "numpy"])
 @pytest.mark.parametrize("outlier", [0.0, 0.1])
-def test_refinement_objective_numpy_equals_torch(outlier):
-    """The CPU (NumPy) objective and the torch one (CUDA's) agree, float32 data as in use."""
+def test_refinement_objective_cpu_paths_equal_torch(outlier, path):
+    """The CPU objectives (the compiled kernel, NumPy) and the torch one (CUDA's) agree,
+    float32 data as in use, at poses that project some points outside the crop (clamped)."""
     prob = _refine_problem(outlier, torch.float32)
-    assert prob._np is not None
+    ref = _refine_problem(outlier, torch.float32)
+    _force_path(prob, path)
+    _force_path(ref, "torch")
     rng = np.random.default_rng(1)
-    for _ in range(5):
-        theta = rng.normal(size=6) * np.array([0.5, 0.5, 0.5, 2.0, 2.0, 20.0])
-        f_np, g_np = prob.objective(theta)
-        arrays = prob._np
-        object.__setattr__(prob, "_np", None)
-        f_t, g_t = prob.objective(theta)
-        object.__setattr__(prob, "_np", arrays)
-        np.testing.assert_allclose(f_np, f_t, rtol=1e-6)
-        np.testing.assert_allclose(g_np, g_t, rtol=1e-5, atol=1e-9)
+    clamped = 0
+    thetas = [rng.normal(size=6) * np.array([0.5, 0.5, 0.5, 2.0, 2.0, 20.0]) for _ in range(5)]
+    thetas.append(np.array([0.2, -0.1, 0.3, 70.0, -65.0, 5.0]))  # partly off the crop
+    for theta in thetas:
+        f_c, g_c = prob.objective(theta)
+        f_t, g_t = ref.objective(theta)
+        np.testing.assert_allclose(f_c, f_t, rtol=1e-6)
+        np.testing.assert_allclose(g_c, g_t, rtol=1e-5, atol=1e-9)
+        _, a, _ = ref._forward(theta)
+        X = a + ref.centroid + torch.from_numpy(theta[3:])
+        px = 200.0 * X[:, 0] / X[:, 2] + 19.5
+        py = 200.0 * X[:, 1] / X[:, 2] + 19.5
+        clamped += int(((px < 0) | (px > ref.w - 1) | (py < 0) | (py > ref.h - 1)).sum())
+    assert clamped > 0  # the clamp's zero gradient is exercised
 
 
 def test_defaults_full_size(objects):

@@ -1,0 +1,143 @@
+"""Compiled CPU kernels (Numba) for the estimator's per-point loops.
+
+The refinement objective is evaluated 100-300 times per crop on a few thousand points. In
+NumPy each evaluation is about 30 array operations, each a pass over memory plus a fixed
+call overhead; fused into one loop over the points it touches each point once. The NumPy
+implementation (:meth:`surfemb_core.pose.refine.RefineProblem._objective_np`) stays the
+reference and the fallback when Numba is missing, and the torch one serves CUDA tensors.
+
+Kernels are compiled on first use and cached on disk (``cache=True``: next to this file, or
+under ``NUMBA_CACHE_DIR`` where that is not writable); the first call in a fresh
+installation costs about a second of compilation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # pragma: no cover - exercised by whichever branch the environment has
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    numba = None
+    HAVE_NUMBA = False
+
+
+def _refine_sums_py(
+    R: np.ndarray,
+    tvec: np.ndarray,
+    y: np.ndarray,
+    keys: np.ndarray,
+    image: np.ndarray,
+    K: np.ndarray,
+    h: int,
+    w: int,
+    robust: bool,
+    lin_off: float,
+    lout: float,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Sums of the refinement objective over the points (compiled by Numba when present).
+
+    Per point i: ``X_i = R y_i + tvec`` in the camera frame (mm), its pinhole projection
+    (clamped to the crop), the bilinear interpolation of ``image`` (the 2 x 2 neighbourhood of
+    augmented queries ``[q, -lse]`` per pixel) dotted with the point's augmented key: ``f_i``
+    = log p(c_i | q(pi(X_i))) (nats), and ``df_i / dX_i`` (zero along a clamped coordinate).
+    With ``robust`` the point's value is ``logaddexp(f_i + lin_off, lout)`` and its gradient
+    is scaled by ``sigmoid(f_i + lin_off - lout)`` (the outlier mixture of ``RefineProblem``).
+
+    Args:
+        R: (3, 3) float64 rotation of the offsets.
+        tvec: (3,) float64 centroid + translation, mm.
+        y: (n, 3) float64 offsets of the points from their centroid, mm.
+        keys: (n, E + 1) float32 augmented keys ``[k, 1]``.
+        image: (h * w, 4, E + 1) float32 refinement image (``refine.refinement_image``).
+        K: (3, 3) float64 crop intrinsics.
+        h, w: crop size, pixels.
+        robust, lin_off, lout: the outlier mixture (``log(1 - outlier)``,
+            ``log(outlier / |S|)``).
+
+    Returns:
+        fsum: sum of the per-point values (nats).
+        g_t: (3,) float64 sum of ``dF_i / dX_i``.
+        Mx: (3, 3) float64 ``sum_i a_i (dF_i / dX_i)^T`` with ``a_i = R y_i``.
+    """
+    n = y.shape[0]
+    e1 = keys.shape[1]
+    k00, k01, k02 = K[0, 0], K[0, 1], K[0, 2]
+    k11, k12 = K[1, 1], K[1, 2]
+    xmax = w - 1 - 1e-6
+    ymax = h - 1 - 1e-6
+    fsum = 0.0
+    g_t = np.zeros(3)
+    Mx = np.zeros((3, 3))
+    for i in range(n):
+        a0 = R[0, 0] * y[i, 0] + R[0, 1] * y[i, 1] + R[0, 2] * y[i, 2]
+        a1 = R[1, 0] * y[i, 0] + R[1, 1] * y[i, 1] + R[1, 2] * y[i, 2]
+        a2 = R[2, 0] * y[i, 0] + R[2, 1] * y[i, 1] + R[2, 2] * y[i, 2]
+        X0 = a0 + tvec[0]
+        X1 = a1 + tvec[1]
+        X2 = a2 + tvec[2]
+        iz = 1.0 / max(X2, 1e-6)
+        ex = (k00 * X0 + k01 * X1) * iz
+        ey = (k11 * iz) * X1
+        px = ex + k02
+        py = ey + k12
+        pxc = min(max(px, 0.0), xmax)
+        pyc = min(max(py, 0.0), ymax)
+        x0 = math.floor(pxc)
+        y0 = math.floor(pyc)
+        ax = pxc - x0
+        ay = pyc - y0
+        i00 = int(y0) * w + int(x0)
+        v00 = 0.0
+        v10 = 0.0
+        v01 = 0.0
+        v11 = 0.0
+        for e in range(e1):
+            kv = keys[i, e]
+            v00 += image[i00, 0, e] * kv
+            v10 += image[i00, 1, e] * kv
+            v01 += image[i00, 2, e] * kv
+            v11 += image[i00, 3, e] * kv
+        dx = v10 - v00
+        dy = v01 - v00
+        dxy = v11 - v10 - dy
+        f = v00 + ax * dx + ay * (dy + ax * dxy)
+        dfx = (dx + ay * dxy) if px == pxc else 0.0
+        dfy = (dy + ax * dxy) if py == pyc else 0.0
+        g0 = dfx * (k00 * iz)
+        g1 = (dfx * k01 + dfy * k11) * iz
+        g2 = -(dfx * ex + dfy * ey) * iz
+        if robust:
+            lin = f + lin_off
+            d = lin - lout
+            if d >= 0.0:
+                wgt = 1.0 / (1.0 + math.exp(-d))
+                f = lin + math.log1p(math.exp(-d))
+            else:
+                ed = math.exp(d)
+                wgt = ed / (1.0 + ed)
+                f = lout + math.log1p(ed)
+            g0 *= wgt
+            g1 *= wgt
+            g2 *= wgt
+        fsum += f
+        g_t[0] += g0
+        g_t[1] += g1
+        g_t[2] += g2
+        Mx[0, 0] += a0 * g0
+        Mx[0, 1] += a0 * g1
+        Mx[0, 2] += a0 * g2
+        Mx[1, 0] += a1 * g0
+        Mx[1, 1] += a1 * g1
+        Mx[1, 2] += a1 * g2
+        Mx[2, 0] += a2 * g0
+        Mx[2, 1] += a2 * g1
+        Mx[2, 2] += a2 * g2
+    return fsum, g_t, Mx
+
+
+refine_sums = numba.njit(cache=True, nogil=True)(_refine_sums_py) if HAVE_NUMBA else None
