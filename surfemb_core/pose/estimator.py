@@ -53,11 +53,10 @@ from surfemb_core.pose.scoring import (
     ZBUFFER_CHUNK,
     ZPoints,
     corr_scores,
-    keys_to_indices,
     mask_scores,
     neighbour_table,
     zbuffer,
-    zbuffer_keys,
+    zpoints_indices,
 )
 from surfemb_core.pose.types import CropObservation, ObjectSurface, PoseEstimate, PoseHypotheses
 
@@ -244,9 +243,7 @@ class _Scorer:
             if self.zpoints is None:  # more than 65,536 scoring points: 32-bit depths
                 part = zbuffer(R[i:j], t[i:j], self.pts_dec, self.K_ds_f, pc.h, pc.w)[0].int()
             else:
-                part = keys_to_indices(
-                    zbuffer_keys(R[i:j], t[i:j], self.zpoints, self.K_ds_f, pc.h, pc.w)
-                )
+                part = zpoints_indices(R[i:j], t[i:j], self.zpoints, self.K_ds_f, pc.h, pc.w)
             idx[i:j] = part
             cov = part >= 0
             s_m[i:j] = mask_scores(cov, log_pos, log_neg)

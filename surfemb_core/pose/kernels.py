@@ -141,3 +141,69 @@ def _refine_sums_py(
 
 
 refine_sums = numba.njit(cache=True, nogil=True)(_refine_sums_py) if HAVE_NUMBA else None
+
+
+EMPTY32 = np.int32(np.iinfo(np.int32).max)
+EMPTY_DEPTH = np.int32(32767 << 16)
+
+
+def _zbuffer_indices_py(
+    P: np.ndarray, homog: np.ndarray, ok: np.ndarray, h: int, w: int, out: np.ndarray
+) -> None:
+    """Nearest point per pixel of B poses, the loop of ``scoring.zbuffer_keys`` fused.
+
+    Per pose b and point i: ``(u', v', z, zq) = P[b] @ homog[i]`` with ``u' = u + 1.5 z``
+    (pixel centres at integers, a one-pixel border), pixel ``floor(u' / z)``, ``floor(v' /
+    z)`` clamped to the bordered buffer, and the packed key ``(zq << 16) + i`` (15-bit depth
+    clamped to [0, 32766], 16-bit index): the smallest key per pixel wins, so the nearest point
+    and among equal depth steps the lower index. A point behind the camera plane lands nowhere;
+    a pose with a non-finite row or marked not ``ok`` covers no pixel.
+
+    Args:
+        P: (B, 4, 4) float32 projection rows (see ``zbuffer_keys``).
+        homog: (n, 4) float32 homogeneous points (last column 1), n <= 65,536.
+        ok: (B,) bool, the pose's depth bound is finite.
+        h, w: image size, pixels.
+        out: (B, h * w) int32, filled with the point index per pixel, -1 where none landed.
+    """
+    b_n = P.shape[0]
+    n = homog.shape[0]
+    w2 = w + 2
+    buf = np.empty((h + 2) * w2, np.int32)
+    zero, one = np.float32(0.0), np.float32(1.0)
+    umax, vmax, zmax = np.float32(w + 1), np.float32(h + 1), np.float32(32766.0)
+    for b in range(b_n):
+        good = ok[b]
+        for r in range(4):
+            for c in range(4):
+                good = good and math.isfinite(P[b, r, c])
+        if not good:
+            out[b, :] = -1
+            continue
+        buf[:] = EMPTY32
+        p00, p01, p02, p03 = P[b, 0, 0], P[b, 0, 1], P[b, 0, 2], P[b, 0, 3]
+        p10, p11, p12, p13 = P[b, 1, 0], P[b, 1, 1], P[b, 1, 2], P[b, 1, 3]
+        p20, p21, p22, p23 = P[b, 2, 0], P[b, 2, 1], P[b, 2, 2], P[b, 2, 3]
+        p30, p31, p32, p33 = P[b, 3, 0], P[b, 3, 1], P[b, 3, 2], P[b, 3, 3]
+        for i in range(n):
+            x0, x1, x2 = homog[i, 0], homog[i, 1], homog[i, 2]
+            z = p20 * x0 + p21 * x1 + p22 * x2 + p23
+            if not z > zero:  # behind the camera plane
+                continue
+            iz = one / z
+            u = min(max((p00 * x0 + p01 * x1 + p02 * x2 + p03) * iz, zero), umax)
+            v = min(max((p10 * x0 + p11 * x1 + p12 * x2 + p13) * iz, zero), vmax)
+            zq = min(max(p30 * x0 + p31 * x1 + p32 * x2 + p33, zero), zmax)
+            key = (np.int32(zq) << 16) + np.int32(i)
+            f = np.int32(v) * w2 + np.int32(u)  # truncation = floor on [0, w + 1]
+            buf[f] = min(key, buf[f])  # branch-free: measured 2x faster than a test
+        for y in range(h):
+            row = (y + 1) * w2 + 1
+            for x in range(w):
+                k = buf[row + x]
+                out[b, y * w + x] = -1 if k >= EMPTY_DEPTH else (k & 0xFFFF)
+
+
+zbuffer_indices_kernel = (
+    numba.njit(cache=True, nogil=True)(_zbuffer_indices_py) if HAVE_NUMBA else None
+)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from surfemb_core.pose.kernels import zbuffer_indices_kernel
+
 _EMPTY = torch.iinfo(torch.int64).max
 
 
@@ -111,6 +113,25 @@ class ZPoints:
         return cls(homog, centre, radius)
 
 
+def _zbuffer_rows(
+    R: torch.Tensor, t: torch.Tensor, zp: ZPoints, K: torch.Tensor, w: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projection rows (B, 4, 4) of :func:`zbuffer_keys` and each pose's nearest depth (B,).
+
+    Rows: ``u + 1.5 z``, ``v + 1.5 z`` (bordered buffer, floor of the nearest centre), ``z``,
+    and the depth quantised over the points' bounding sphere, ``(z - lo) * 32766 / d``.
+    """
+    dt = zp.homog.dtype
+    R, t = R.to(dt), t.to(dt)
+    lo = R[:, 2] @ zp.centre + t[:, 2] - zp.radius  # (B,) nearest possible depth per pose
+    q = 32766.0 / (2 * zp.radius)
+    Rt = torch.cat([R, t[:, :, None]], dim=2)  # (B, 3, 4)
+    P = K.to(dt) @ Rt
+    P = torch.cat([P[:, :2] + 1.5 * P[:, 2:3], P[:, 2:3], q * Rt[:, 2:3]], dim=1)
+    P[:, 3, 3] -= q * lo
+    return P, lo
+
+
 def zbuffer_keys(
     R: torch.Tensor, t: torch.Tensor, zp: ZPoints, K: torch.Tensor, h: int, w: int
 ) -> torch.Tensor:
@@ -131,20 +152,12 @@ def zbuffer_keys(
         (B, h * w) int32 keys; ``>= _EMPTY_DEPTH`` where no point landed (see
         :func:`keys_to_indices`).
     """
+    P, lo = _zbuffer_rows(R, t, zp, K, w)
     b = R.shape[0]
     n = zp.homog.shape[0]
     dt = zp.homog.dtype
     dev = zp.homog.device
-    R, t = R.to(dt), t.to(dt)
     w2, hw2 = w + 2, (h + 2) * (w + 2)
-    lo = R[:, 2] @ zp.centre + t[:, 2] - zp.radius  # (B,) nearest possible depth per pose
-    q = 32766.0 / (2 * zp.radius)
-    Rt = torch.cat([R, t[:, :, None]], dim=2)  # (B, 3, 4)
-    P = K.to(dt) @ Rt
-    # rows: u + 1.5 z, v + 1.5 z (bordered buffer, floor of the nearest centre), z, and the
-    # quantised depth (z - lo) * q
-    P = torch.cat([P[:, :2] + 1.5 * P[:, 2:3], P[:, 2:3], q * Rt[:, 2:3]], dim=1)
-    P[:, 3, 3] -= q * lo
     uvzq = torch.matmul(P, zp.homog.T)  # (B, 4, n)
     z = uvzq[:, 2]
     # floor_, not trunc_ (equal on [0, w + 1]): torch's CPU trunc_ is about 10x slower
@@ -169,6 +182,25 @@ def keys_to_indices(keys: torch.Tensor) -> torch.Tensor:
     return torch.where(keys >= _EMPTY_DEPTH, -1, keys & 0xFFFF)
 
 
+def zpoints_indices(
+    R: torch.Tensor, t: torch.Tensor, zp: ZPoints, K: torch.Tensor, h: int, w: int
+) -> torch.Tensor:
+    """``keys_to_indices(zbuffer_keys(...))``: (B, h * w) int32 nearest point, -1 where none.
+
+    On the CPU with Numba, one fused loop per pose (``kernels.zbuffer_indices_kernel``:
+    measured 5x faster than the dozen torch operations per point); otherwise the torch path.
+    """
+    if zbuffer_indices_kernel is None or zp.homog.device.type != "cpu":
+        return keys_to_indices(zbuffer_keys(R, t, zp, K, h, w))
+    P, lo = _zbuffer_rows(R, t, zp, K, w)
+    out = torch.empty(R.shape[0], h * w, dtype=torch.int32)
+    zbuffer_indices_kernel(
+        P.contiguous().numpy(), zp.homog.contiguous().numpy(), torch.isfinite(lo).numpy(),
+        h, w, out.numpy(),
+    )  # fmt: skip
+    return out
+
+
 def zbuffer_indices(
     R: torch.Tensor, t: torch.Tensor, points: torch.Tensor, K: torch.Tensor, h: int, w: int
 ) -> torch.Tensor:
@@ -180,7 +212,7 @@ def zbuffer_indices(
     """
     if points.shape[0] > 65536:
         return zbuffer(R, t, points, K, h, w)[0]
-    return keys_to_indices(zbuffer_keys(R, t, ZPoints.of(points), K, h, w)).long()
+    return zpoints_indices(R, t, ZPoints.of(points), K, h, w).long()
 
 
 def neighbour_table(queries: torch.Tensor, lse: torch.Tensor, pool: int) -> torch.Tensor:

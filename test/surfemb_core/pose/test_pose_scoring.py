@@ -5,11 +5,30 @@ import math
 import pytest
 import torch
 
-from surfemb_core.pose.scoring import zbuffer, zbuffer_indices
+from surfemb_core.pose import scoring
+from surfemb_core.pose.scoring import (
+    ZPoints,
+    keys_to_indices,
+    zbuffer,
+    zbuffer_indices,
+    zbuffer_keys,
+    zpoints_indices,
+)
+
+
+@pytest.fixture(params=["kernel", "torch"])
+def zbuffer_path(request, monkeypatch):
+    """Run a test on the compiled z-buffer loop (when Numba is installed) and on torch's."""
+    if request.param == "kernel":
+        if scoring.zbuffer_indices_kernel is None:
+            pytest.skip("numba not installed")
+    else:
+        monkeypatch.setattr(scoring, "zbuffer_indices_kernel", None)
+    return request.param
 
 
 @pytest.mark.parametrize("fn", [zbuffer, zbuffer_indices])
-def test_degenerate_poses_cover_no_pixel(fn):
+def test_degenerate_poses_cover_no_pixel(fn, zbuffer_path):
     g = torch.Generator().manual_seed(0)
     points = torch.rand(500, 3, generator=g) * 50 - 25
     K = torch.tensor([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
@@ -40,3 +59,27 @@ def test_degenerate_poses_cover_no_pixel(fn):
     assert torch.equal(hit, torch.isfinite(expected))
     chosen = x[idx[0][hit], 2]
     assert bool((chosen - expected[hit] <= 2 * 25 * math.sqrt(3) / 32766 + 1e-4).all())
+
+
+def test_compiled_zbuffer_equals_torch_keys():
+    """The fused loop gives the torch path's nearest point per pixel (random poses around
+    and partly outside a small image, one pose behind the camera plane)."""
+    if scoring.zbuffer_indices_kernel is None:
+        pytest.skip("numba not installed")
+    g = torch.Generator().manual_seed(3)
+    points = torch.rand(3000, 3, generator=g) * 60 - 30
+    zp = ZPoints.of(points)
+    K = torch.tensor([[120.0, 0.5, 23.5], [0, 118.0, 19.5], [0, 0, 1]])
+    b = 40
+    ang = torch.randn(b, 3, generator=g)
+    R = torch.linalg.matrix_exp(torch.cross(torch.eye(3)[None].expand(b, 3, 3),
+                                            ang[:, None, :].expand(b, 3, 3), dim=2))  # fmt: skip
+    t = torch.cat([torch.randn(b, 2, generator=g) * 40, 150 + torch.rand(b, 1, generator=g) * 300],
+                  dim=1)  # fmt: skip
+    R[0], t[0] = torch.eye(3), torch.tensor([0.0, 0.0, 10.0])  # camera inside the points
+    fast = zpoints_indices(R, t, zp, K, 40, 48)
+    ref = keys_to_indices(zbuffer_keys(R, t, zp, K, 40, 48))
+    assert fast.dtype == torch.int32 and fast.shape == ref.shape == (b, 40 * 48)
+    assert (ref >= 0).sum() > 1000 and (ref[0] >= 0).sum() > 20
+    # float rounding of the projection may move a point across a pixel edge: a handful
+    assert float((fast != ref).float().mean()) < 1e-3
