@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from surfemb_core.pose.kernels import sample_in_blocks_kernel
+
 BLOCK = 64  # keys per sampling block
 # Logits relative to a pixel's reference are clamped here (in nats; the tiles use it in bits)
 # before the exponential: torch's vectorised ``exp`` / ``exp2`` take a scalar slow path
@@ -238,12 +240,21 @@ def sample_in_blocks(
 
     Returns:
         (N,) long key index per draw (in ``[0, M)``; padded keys have probability 0).
+
+    On the CPU with Numba one fused loop per draw (``kernels.sample_in_blocks_kernel``); the
+    torch path (CUDA, or without Numba) draws the same keys up to float rounding at ties.
     """
     n, e = queries.shape
     kb = keys_aug.view(-1, BLOCK, e + 1)
     out = torch.empty(n, dtype=torch.long, device=queries.device)
     u = torch.rand(n, generator=generator, device=generator.device, dtype=torch.float64)
     u = u.to(device=queries.device, dtype=queries.dtype)
+    if sample_in_blocks_kernel is not None and queries.device.type == "cpu":
+        sample_in_blocks_kernel(
+            queries.float().contiguous().numpy(), keys_aug.float().contiguous().numpy(),
+            blocks.contiguous().numpy(), float(gamma), u.float().numpy(), out.numpy(),
+        )  # fmt: skip
+        return out
     for i in range(0, n, chunk):
         q = torch.cat([queries[i : i + chunk], queries.new_ones(min(chunk, n - i), 1)], dim=1)
         s = torch.bmm(kb[blocks[i : i + chunk]], q[:, :, None])[:, :, 0] * gamma  # (n', BLOCK)

@@ -207,3 +207,54 @@ def _zbuffer_indices_py(
 zbuffer_indices_kernel = (
     numba.njit(cache=True, nogil=True)(_zbuffer_indices_py) if HAVE_NUMBA else None
 )
+
+
+def _sample_in_blocks_py(
+    queries: np.ndarray,
+    keys_aug: np.ndarray,
+    blocks: np.ndarray,
+    gamma: float,
+    u: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """One key per draw inside its block of 64, ``P(key) ~ exp(gamma q.k)`` (inverse CDF).
+
+    The loop of ``distributions.sample_in_blocks`` fused: per draw the block's 64 augmented
+    dot products (the bias column gives padded keys -1e4, probability 0), their sharpened
+    weights relative to the block maximum (clamped at e^-87: no float32 denormals), the
+    cumulative sum, and the number of partial sums below ``u * total``.
+
+    Args:
+        queries: (N, E) float32 query of each draw.
+        keys_aug: (M_pad, E + 1) float32 augmented keys.
+        blocks: (N,) int64 block per draw.
+        gamma: sharpening exponent.
+        u: (N,) float32 uniforms in [0, 1).
+        out: (N,) int64, filled with the key index per draw.
+    """
+    n, e = queries.shape
+    s = np.empty(64, np.float32)
+    for i in range(n):
+        base = blocks[i] * 64
+        mx = np.float32(-np.inf)
+        for j in range(64):
+            a = keys_aug[base + j, e]
+            for d in range(e):
+                a += keys_aug[base + j, d] * queries[i, d]
+            a *= gamma
+            s[j] = a
+            mx = max(mx, a)
+        c = np.float32(0.0)
+        for j in range(64):
+            c += math.exp(max(s[j] - mx, np.float32(-87.0)))
+            s[j] = c
+        thr = u[i] * c
+        k = 0
+        for j in range(64):
+            k += s[j] < thr
+        out[i] = base + min(k, 63)
+
+
+sample_in_blocks_kernel = (
+    numba.njit(cache=True, nogil=True)(_sample_in_blocks_py) if HAVE_NUMBA else None
+)

@@ -87,3 +87,23 @@ def test_block_cdf_and_lse_match_float64():
     got = block_cdf(bl)
     assert got.dtype == torch.float64 and float((got - ref).abs().max()) < 1e-6
     assert bool((got[1:] >= got[:-1]).all())
+
+
+@pytest.mark.parametrize("scale", [1.0, 20.0])
+def test_compiled_in_block_sampling_equals_torch(scale, monkeypatch):
+    """The fused per-draw loop picks the key torch's batched path picks for the same uniforms
+    (up to float rounding at a CDF step), padded keys never."""
+    from surfemb_core.pose import distributions as D
+
+    if D.sample_in_blocks_kernel is None:
+        pytest.skip("numba not installed")
+    q, k = _problem(scale, p=200, m=1000)  # 1000 keys: the last block is partly padding
+    ka = augment_keys(k.float())
+    g = torch.Generator().manual_seed(5)
+    blocks = torch.randint(0, ka.shape[0] // BLOCK, (5000,), generator=g)
+    rows = torch.randint(0, q.shape[0], (5000,), generator=g)
+    fast = D.sample_in_blocks(q.float()[rows], ka, blocks, 1.5, torch.Generator().manual_seed(1))
+    monkeypatch.setattr(D, "sample_in_blocks_kernel", None)
+    ref = D.sample_in_blocks(q.float()[rows], ka, blocks, 1.5, torch.Generator().manual_seed(1))
+    assert bool((fast // BLOCK == blocks).all()) and int(fast.max()) < k.shape[0]
+    assert float((fast != ref).float().mean()) < 2e-3
