@@ -47,6 +47,7 @@ from surfemb_core.pose.hypotheses import (
     p3p_request,
     prune_solutions,
 )
+from surfemb_core.pose.kernels import warm_up_kernels
 from surfemb_core.pose.p3p import p4p_select
 from surfemb_core.pose.refine import refine_pose, refinement_image
 from surfemb_core.pose.scoring import (
@@ -437,6 +438,8 @@ class PoseEstimator:
             raise ConfigError(f"config must be an EstimatorConfig, got {type(config)}")
         self.config = config
         self.device = torch.device(device)
+        if self.device.type == "cpu":
+            warm_up_kernels()  # compile / load the CPU loops now, not in the first frame
 
     # ------------------------------------------------------------------ helpers
     def _tensor(self, x, dtype=torch.float32) -> torch.Tensor:

@@ -258,3 +258,32 @@ def _sample_in_blocks_py(
 sample_in_blocks_kernel = (
     numba.njit(cache=True, nogil=True)(_sample_in_blocks_py) if HAVE_NUMBA else None
 )
+
+
+_warm = False
+
+
+def warm_up_kernels() -> None:
+    """Compile (or load from the disk cache) every kernel once per process, on tiny inputs.
+
+    ``PoseEstimator`` calls it when built for the CPU, so that a node pays the compilation
+    (about 3.5 s on first use after installation, 0.3-0.4 s from the disk cache) at configure
+    time rather than in its first frame. A no-op without Numba and after the first call.
+    """
+    global _warm
+    if _warm or not HAVE_NUMBA:
+        return
+    f32, e = np.float32, 13
+    refine_sums(
+        np.eye(3), np.array([0.0, 0.0, 10.0]), np.zeros((2, 3)), np.zeros((2, e), f32),
+        np.zeros((4, 4, e), f32), np.eye(3), 2, 2, True, -0.1, -10.0,
+    )  # fmt: skip
+    zbuffer_indices_kernel(
+        np.zeros((1, 4, 4), f32), np.ones((3, 4), f32), np.ones(1, np.bool_), 4, 4,
+        np.zeros((1, 16), np.int32),
+    )  # fmt: skip
+    sample_in_blocks_kernel(
+        np.zeros((2, e - 1), f32), np.zeros((64, e), f32), np.zeros(2, np.int64), 1.5,
+        np.zeros(2, f32), np.zeros(2, np.int64),
+    )  # fmt: skip
+    _warm = True
