@@ -260,6 +260,80 @@ sample_in_blocks_kernel = (
 )
 
 
+def _visible_points_py(
+    R: np.ndarray,
+    t: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    K: np.ndarray,
+    h: int,
+    w: int,
+    tol: float,
+    valid: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """The loop of ``refine.visible_points`` fused: front-facing samples, their depth z-buffer
+    at crop resolution, its 3 x 3 minimum, and the samples within ``tol`` of it.
+
+    Args:
+        R: (3, 3) float64 rotation; t: (3,) float64 translation, mm.
+        points, normals: (M, 3) float32 surface samples and unit normals.
+        K: (3, 3) float64 crop intrinsics; h, w: crop size, pixels.
+        tol: depth tolerance, mm.
+        valid: (h * w) bool pixels that may hold a visible sample (all True when unused).
+        out: (M,) bool, set True for each visible sample.
+    """
+    m = points.shape[0]
+    k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    depth = np.full(h * w, np.inf)
+    cz = np.empty(m)
+    pix = np.full(m, -1, np.int64)  # nearest pixel of each facing sample in front, or -1
+    for i in range(m):
+        out[i] = False
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        c0 = R[0, 0] * p0 + R[0, 1] * p1 + R[0, 2] * p2 + t[0]
+        c1 = R[1, 0] * p0 + R[1, 1] * p1 + R[1, 2] * p2 + t[1]
+        c2 = R[2, 0] * p0 + R[2, 1] * p1 + R[2, 2] * p2 + t[2]
+        n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+        f = (
+            (R[0, 0] * n0 + R[0, 1] * n1 + R[0, 2] * n2) * c0
+            + (R[1, 0] * n0 + R[1, 1] * n1 + R[1, 2] * n2) * c1
+            + (R[2, 0] * n0 + R[2, 1] * n1 + R[2, 2] * n2) * c2
+        )
+        if not (f < 0.0 and c2 > 1e-6):
+            continue
+        u = (k00 * c0 + k01 * c1) / c2 + k02
+        v = k11 * c1 / c2 + k12
+        x = math.floor(u + 0.5)
+        y = math.floor(v + 0.5)
+        if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
+            continue
+        q = int(y) * w + int(x)
+        pix[i] = q
+        cz[i] = c2
+        if c2 < depth[q]:
+            depth[q] = c2
+    zmin = np.full(h * w, np.inf)
+    for y in range(h):
+        for x in range(w):
+            z = depth[y * w + x]
+            if z == np.inf:
+                continue
+            for yy in range(max(0, y - 1), min(h, y + 2)):
+                for xx in range(max(0, x - 1), min(w, x + 2)):
+                    if z < zmin[yy * w + xx]:
+                        zmin[yy * w + xx] = z
+    for i in range(m):
+        q = pix[i]
+        if q >= 0 and valid[q] and cz[i] <= zmin[q] + tol:
+            out[i] = True
+
+
+visible_points_kernel = (
+    numba.njit(cache=True, nogil=True)(_visible_points_py) if HAVE_NUMBA else None
+)
+
+
 _warm = False
 
 
@@ -285,5 +359,9 @@ def warm_up_kernels() -> None:
     sample_in_blocks_kernel(
         np.zeros((2, e - 1), f32), np.zeros((64, e), f32), np.zeros(2, np.int64), 1.5,
         np.zeros(2, f32), np.zeros(2, np.int64),
+    )  # fmt: skip
+    visible_points_kernel(
+        np.eye(3), np.array([0.0, 0.0, 10.0]), np.zeros((2, 3), f32), np.ones((2, 3), f32),
+        np.eye(3), 2, 2, 1.0, np.ones(4, np.bool_), np.zeros(2, np.bool_),
     )  # fmt: skip
     _warm = True

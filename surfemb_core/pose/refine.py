@@ -21,7 +21,7 @@ import scipy.special
 import torch
 
 from surfemb_core.pose.distributions import augment_keys, normalisers
-from surfemb_core.pose.kernels import refine_sums
+from surfemb_core.pose.kernels import refine_sums, visible_points_kernel
 from surfemb_core.pose.scoring import zbuffer
 
 logger = logging.getLogger(__name__)
@@ -262,6 +262,18 @@ def visible_points(
         (n_vis,) long indices into ``points``.
     """
     dev = points.device
+    if visible_points_kernel is not None and dev.type == "cpu":  # one fused loop (kernels.py)
+        out = np.empty(points.shape[0], dtype=np.bool_)
+        vmask = (
+            np.ones(h * w, dtype=np.bool_) if valid is None
+            else valid.reshape(-1).cpu().numpy().astype(np.bool_)
+        )  # fmt: skip
+        visible_points_kernel(
+            np.asarray(R, np.float64), np.asarray(t, np.float64),
+            points.float().contiguous().numpy(), normals.float().contiguous().numpy(),
+            np.asarray(K, np.float64), h, w, float(tol), vmask, out,
+        )  # fmt: skip
+        return torch.from_numpy(np.flatnonzero(out))
     Rt = torch.from_numpy(R).to(dev, points.dtype)
     tt = torch.from_numpy(t).to(dev, points.dtype)
     cam = points @ Rt.T + tt

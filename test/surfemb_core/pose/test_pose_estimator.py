@@ -526,3 +526,30 @@ def test_adaptive_termination_keeps_drawing_without_agreement(mug):
     h = r.hypotheses
     assert h.n_sampled == cfg.n_samples or h.n_survived >= cfg.max_scored
     assert _basin(h, 0, cfg, mug.obj.diameter) < 10
+
+
+def test_compiled_visible_points_equal_torch(mug, monkeypatch):
+    """The fused visibility loop selects the torch path's samples (the mug's 10,000 samples at
+    three poses, one partly outside the crop, one with a validity mask)."""
+    import surfemb_core.pose.refine as refine_module
+    from surfemb_core.geometry.rotations import random_rotations
+
+    if refine_module.visible_points_kernel is None:
+        pytest.skip("numba not installed")
+    pts = torch.as_tensor(mug.points, dtype=torch.float32)
+    nrm = torch.as_tensor(mug.normals, dtype=torch.float32)
+    K = np.array([[300.0, 0.4, 111.5], [0, 298.0, 107.5], [0, 0, 1]])
+    valid = torch.ones(224, 224, dtype=torch.bool)
+    valid[:, 150:] = False
+    rng = np.random.default_rng(4)
+    cases = [(np.array([0.0, 0, 600]), None), (np.array([120.0, -40, 500]), None),
+             (np.array([10.0, 5, 650]), valid)]  # fmt: skip
+    for t, v in cases:
+        R = random_rotations(1, rng)[0]
+        fast = refine_module.visible_points(R, t, pts, nrm, K, 224, 224, 5.0, v)
+        with monkeypatch.context() as m:
+            m.setattr(refine_module, "visible_points_kernel", None)
+            ref = refine_module.visible_points(R, t, pts, nrm, K, 224, 224, 5.0, v)
+        a, b = set(fast.tolist()), set(ref.tolist())
+        assert len(b) > 500
+        assert len(a ^ b) <= 0.002 * len(b)  # float rounding at pixel edges and the tolerance
