@@ -334,6 +334,46 @@ visible_points_kernel = (
 )
 
 
+def _corr_scores_py(
+    idx: np.ndarray, keys_score: np.ndarray, nbr: np.ndarray, out: np.ndarray
+) -> None:
+    """``s_C`` per hypothesis, the gathers of ``scoring.corr_scores`` fused.
+
+    For each hypothesis b and pixel u its z-buffer covers (``idx[b, u] >= 0``): the largest
+    over the ``k2`` neighbours v of ``[k, 1] . [q_v, -lse_v]`` (a log-probability; -inf
+    outside the image), clamped at 0; ``out[b]`` is their mean, -inf with no covered pixel.
+
+    Args:
+        idx: (B, P) int32 nearest scoring point per pixel, -1 where empty.
+        keys_score: (n, E + 1) float32 augmented keys of the scoring points.
+        nbr: (P, E + 1, k2) float32 neighbour table (``scoring.neighbour_table``).
+        out: (B,) float32, filled with s_C in nats.
+    """
+    b_n, p_n = idx.shape
+    e1 = keys_score.shape[1]
+    k2 = nbr.shape[2]
+    for b in range(b_n):
+        acc = 0.0
+        cnt = 0
+        for u in range(p_n):
+            i = idx[b, u]
+            if i < 0:
+                continue
+            best = -np.inf
+            for j in range(k2):
+                d = np.float32(0.0)
+                for e in range(e1):
+                    d += keys_score[i, e] * nbr[u, e, j]
+                if d > best:
+                    best = d
+            acc += min(best, 0.0)
+            cnt += 1
+        out[b] = acc / cnt if cnt > 0 else -np.inf
+
+
+corr_scores_kernel = numba.njit(cache=True, nogil=True)(_corr_scores_py) if HAVE_NUMBA else None
+
+
 _warm = False
 
 
@@ -363,5 +403,9 @@ def warm_up_kernels() -> None:
     visible_points_kernel(
         np.eye(3), np.array([0.0, 0.0, 10.0]), np.zeros((2, 3), f32), np.ones((2, 3), f32),
         np.eye(3), 2, 2, 1.0, np.ones(4, np.bool_), np.zeros(2, np.bool_),
+    )  # fmt: skip
+    corr_scores_kernel(
+        np.zeros((1, 4), np.int32), np.zeros((2, e), f32), np.zeros((4, e, 9), f32),
+        np.zeros(1, f32),
     )  # fmt: skip
     _warm = True

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from surfemb_core.pose.kernels import zbuffer_indices_kernel
+from surfemb_core.pose.kernels import corr_scores_kernel, zbuffer_indices_kernel
 
 _EMPTY = torch.iinfo(torch.int64).max
 
@@ -235,7 +235,8 @@ def neighbour_table(queries: torch.Tensor, lse: torch.Tensor, pool: int) -> torc
     pad[e, :, :r] = -math.inf
     pad[e, :, w + r :] = -math.inf
     cols = [pad[:, dy : dy + h, dx : dx + w] for dy in range(pool) for dx in range(pool)]
-    return torch.stack(cols, dim=-1).reshape(e + 1, h * w, pool * pool).permute(1, 0, 2)
+    table = torch.stack(cols, dim=-1).reshape(e + 1, h * w, pool * pool)
+    return table.permute(1, 0, 2).contiguous()  # contiguous: the compiled s_C reads it as is
 
 
 def mask_scores(
@@ -266,6 +267,13 @@ def corr_scores(idx: torch.Tensor, keys_score: torch.Tensor, nbr: torch.Tensor) 
     Returns:
         (B,) ``s_C`` in nats, -inf where a hypothesis covers no pixel.
     """
+    if corr_scores_kernel is not None and idx.device.type == "cpu":  # one fused loop
+        out = torch.empty(idx.shape[0], dtype=torch.float32)
+        corr_scores_kernel(
+            idx.to(torch.int32).contiguous().numpy(), keys_score.float().contiguous().numpy(),
+            nbr.float().contiguous().numpy(), out.numpy(),
+        )  # fmt: skip
+        return out
     covered = idx >= 0
     cols = covered.any(dim=0).nonzero()[:, 0]  # pixels covered by any hypothesis
     sel = idx[:, cols].clamp_min(0).T.contiguous()  # (U, B)

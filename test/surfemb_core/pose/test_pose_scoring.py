@@ -83,3 +83,26 @@ def test_compiled_zbuffer_equals_torch_keys():
     assert (ref >= 0).sum() > 1000 and (ref[0] >= 0).sum() > 20
     # float rounding of the projection may move a point across a pixel edge: a handful
     assert float((fast != ref).float().mean()) < 1e-3
+
+
+def test_compiled_corr_scores_equal_torch(monkeypatch):
+    """The fused s_C loop equals the torch gathers: random z-buffers with empty pixels, a
+    hypothesis that covers nothing, neighbours outside the image (-inf) at the border."""
+    from surfemb_core.pose.scoring import corr_scores, neighbour_table
+
+    if scoring.corr_scores_kernel is None:
+        pytest.skip("numba not installed")
+    g = torch.Generator().manual_seed(2)
+    h, w, e, n = 12, 15, 6, 50
+    q = torch.randn(h, w, e, generator=g)
+    lse = torch.randn(h, w, generator=g) + 5.0
+    keys = torch.cat([torch.randn(n, e, generator=g), torch.ones(n, 1)], dim=1)
+    nbr = neighbour_table(q, lse, 3)
+    idx = torch.randint(-1, n, (7, h * w), generator=g, dtype=torch.int32)
+    idx[3] = -1  # covers no pixel
+    fast = corr_scores(idx, keys, nbr)
+    monkeypatch.setattr(scoring, "corr_scores_kernel", None)
+    ref = corr_scores(idx, keys, nbr)
+    assert torch.isneginf(fast[3]) and torch.isneginf(ref[3])
+    ok = torch.isfinite(ref)
+    assert torch.allclose(fast[ok], ref[ok], rtol=1e-5, atol=1e-5)
