@@ -7,23 +7,27 @@ implementation (:meth:`surfemb_core.pose.refine.RefineProblem._objective_np`) st
 reference and the fallback when Numba is missing, and the torch one serves CUDA tensors.
 
 Kernels are compiled on first use and cached on disk (``cache=True``: next to this file, or
-under ``NUMBA_CACHE_DIR`` where that is not writable); the first call in a fresh
-installation costs about a second of compilation.
+under ``NUMBA_CACHE_DIR`` where that is not writable); :func:`warm_up_kernels` does it when a
+CPU ``PoseEstimator`` is built. The environment variable ``SURFEMB_NO_NUMBA`` (any value)
+turns every kernel off, as does an installation without Numba.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
-try:  # pragma: no cover - exercised by whichever branch the environment has
-    import numba
+numba = None
+HAVE_NUMBA = False
+if not os.environ.get("SURFEMB_NO_NUMBA"):  # set (to anything) to force the torch/NumPy paths
+    try:  # pragma: no cover - exercised by whichever branch the environment has
+        import numba
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    numba = None
-    HAVE_NUMBA = False
+        HAVE_NUMBA = True
+    except ImportError:  # pragma: no cover
+        numba = None
 
 
 def _refine_sums_py(
