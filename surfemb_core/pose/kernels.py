@@ -1,10 +1,12 @@
-"""Compiled CPU kernels (Numba) for the estimator's per-point loops.
+"""Compiled CPU kernels (Numba) for the estimator's per-element loops.
 
-The refinement objective is evaluated 100-300 times per crop on a few thousand points. In
-NumPy each evaluation is about 30 array operations, each a pass over memory plus a fixed
-call overhead; fused into one loop over the points it touches each point once. The NumPy
-implementation (:meth:`surfemb_core.pose.refine.RefineProblem._objective_np`) stays the
-reference and the fallback when Numba is missing, and the torch one serves CUDA tensors.
+Five loops: the refinement objective (:func:`refine_sums`), the refinement's visible surface
+(``visible_points_kernel``), the scoring z-buffers (``zbuffer_indices_kernel``), ``s_C``
+(``corr_scores_kernel``) and the in-block key draws (``sample_in_blocks_kernel``). In torch or
+NumPy each is a dozen or more array operations per element, each a pass over memory plus a
+fixed call overhead; fused, each element is touched once. The torch / NumPy implementations
+they replace stay beside their callers: they are the references the tests hold the kernels
+to, the fallback without Numba, and the path of CUDA tensors.
 
 Kernels are compiled on first use and cached on disk (``cache=True``: next to this file, or
 under ``NUMBA_CACHE_DIR`` where that is not writable); :func:`warm_up_kernels` does it when a

@@ -188,7 +188,8 @@ def zpoints_indices(
     """``keys_to_indices(zbuffer_keys(...))``: (B, h * w) int32 nearest point, -1 where none.
 
     On the CPU with Numba, one fused loop per pose (``kernels.zbuffer_indices_kernel``:
-    measured 5x faster than the dozen torch operations per point); otherwise the torch path.
+    measured 1.5-2x faster per call than the dozen torch operations per point, setup
+    included; docs/python_api.md); otherwise the torch path.
     """
     if zbuffer_indices_kernel is None or zp.homog.device.type != "cpu":
         return keys_to_indices(zbuffer_keys(R, t, zp, K, h, w))
