@@ -68,6 +68,7 @@ class DdsBackend:
         self._ctx = None
         self._executor = None
         self._thread = None
+        self._stopping = threading.Event()
         self._nodes: list = []
         self._cv = threading.Condition()
         self._by_stamp: dict[int, list[tuple[str, object, float]]] = defaultdict(list)
@@ -146,7 +147,7 @@ class DdsBackend:
     def _spin(self) -> None:
         from surfemb_ros.node import spin_guarded
 
-        spin_guarded(self._executor, self.node)
+        spin_guarded(self._executor, self.node, self._stopping.is_set)
 
     def _wait_matched(self, timeout: float = 20.0) -> None:
         """Until every player publisher and the node's outputs are matched (discovery)."""
@@ -168,6 +169,12 @@ class DdsBackend:
         try:
             if self.node is not None:
                 self.node._stop_worker()
+            # end the spin loop before the executor and nodes go away: destroying a node
+            # while spin_once waits on its entities raised in the spin thread ("Couldn't find
+            # sub-entities entry for removed Waitable")
+            self._stopping.set()
+            if self._thread is not None:
+                self._thread.join(timeout=5.0)
             if self._executor is not None:
                 self._executor.shutdown(timeout_sec=2.0)
             for n in self._nodes:
