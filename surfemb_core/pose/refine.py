@@ -81,10 +81,10 @@ class RefineProblem:
     n_keys: int = 1
 
     def __post_init__(self) -> None:
-        # On the CPU the objective runs in NumPy on views of the same memory: its arrays are
-        # a few thousand elements, where torch's per-operation overhead dominated (measured
-        # per evaluation, one thread: 2.1 against 1.5 ms at 5,000 points, 1.0 against 0.6 ms
-        # at 1,500).
+        # On the CPU the objective runs on NumPy views of the same memory (the compiled loop
+        # below, else NumPy operations): its arrays are a few thousand elements, where torch's
+        # per-operation overhead dominated (measured per evaluation, one thread: 2.1 against
+        # 1.5 ms at 5,000 points, 1.0 against 0.6 ms at 1,500; compiled 0.51 and 0.19 ms).
         arrays = None
         if self.y.device.type == "cpu":
             arrays = (
@@ -92,8 +92,7 @@ class RefineProblem:
                 self.keys.contiguous().numpy(), self.image.contiguous().numpy(),
             )  # fmt: skip
         object.__setattr__(self, "_np", arrays)
-        # the fused per-point loop (kernels.py) where Numba is installed: measured per
-        # evaluation, one thread, against NumPy: see docs/python_api.md
+        # the fused per-point loop (kernels.py) where Numba is installed
         kernel = refine_sums if arrays is not None else None
         object.__setattr__(self, "_kernel", kernel)
 
