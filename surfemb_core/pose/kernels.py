@@ -32,6 +32,11 @@ if not os.environ.get("SURFEMB_NO_NUMBA"):  # set (to anything) to force the tor
         numba = None
 
 
+def _compile(fn):
+    """``fn`` compiled by Numba (disk-cached, releasing the GIL), or None without Numba."""
+    return numba.njit(cache=True, nogil=True)(fn) if HAVE_NUMBA else None
+
+
 def _refine_sums_py(
     R: np.ndarray,
     tvec: np.ndarray,
@@ -146,7 +151,7 @@ def _refine_sums_py(
     return fsum, g_t, Mx
 
 
-refine_sums = numba.njit(cache=True, nogil=True)(_refine_sums_py) if HAVE_NUMBA else None
+refine_sums = _compile(_refine_sums_py)
 
 
 EMPTY32 = np.int32(np.iinfo(np.int32).max)
@@ -210,9 +215,7 @@ def _zbuffer_indices_py(
                 out[b, y * w + x] = -1 if k >= EMPTY_DEPTH else (k & 0xFFFF)
 
 
-zbuffer_indices_kernel = (
-    numba.njit(cache=True, nogil=True)(_zbuffer_indices_py) if HAVE_NUMBA else None
-)
+zbuffer_indices_kernel = _compile(_zbuffer_indices_py)
 
 
 def _sample_in_blocks_py(
@@ -261,9 +264,7 @@ def _sample_in_blocks_py(
         out[i] = base + min(k, 63)
 
 
-sample_in_blocks_kernel = (
-    numba.njit(cache=True, nogil=True)(_sample_in_blocks_py) if HAVE_NUMBA else None
-)
+sample_in_blocks_kernel = _compile(_sample_in_blocks_py)
 
 
 def _visible_points_py(
@@ -335,9 +336,7 @@ def _visible_points_py(
             out[i] = True
 
 
-visible_points_kernel = (
-    numba.njit(cache=True, nogil=True)(_visible_points_py) if HAVE_NUMBA else None
-)
+visible_points_kernel = _compile(_visible_points_py)
 
 
 def _corr_scores_py(
@@ -377,7 +376,7 @@ def _corr_scores_py(
         out[b] = acc / cnt if cnt > 0 else -np.inf
 
 
-corr_scores_kernel = numba.njit(cache=True, nogil=True)(_corr_scores_py) if HAVE_NUMBA else None
+corr_scores_kernel = _compile(_corr_scores_py)
 
 
 _warm = False
