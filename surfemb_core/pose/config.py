@@ -77,6 +77,12 @@ class EstimatorConfig:
             correspondence is worse than uniform (occluders, strong noise under a confident
             mask) stop pulling the pose. 0 is the authors' mean log-likelihood. Default 0.1
             (measured on the held-out mix: recall 0.67 -> 1.0, median MSPD 2.4 -> 0.9 px).
+        refine_min_cos: leave visible points seen more obliquely than this out of the
+            refinement objective (cosine between the surface normal and the line of sight;
+            all are kept when fewer than a quarter would remain). Points near the silhouette
+            project onto edge pixels whose bilinear neighbourhood mixes in background, which
+            biases the optimum towards a smaller, farther pose. 0 keeps every visible point
+            (the authors).
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
@@ -168,6 +174,7 @@ class EstimatorConfig:
     refine_max_points: int = 5_000
     refine_gtol: float = 1e-4
     refine_outlier: float = 0.1
+    refine_min_cos: float = 0.0
     depth_adjust: bool = True
     depth_keep: float = 0.8
     depth_iterations: int = 2
@@ -253,6 +260,8 @@ class EstimatorConfig:
             raise bad("min_mask_prob", "must be in [0, 1)")
         if self.score_points_per_pixel <= 0:
             raise bad("score_points_per_pixel", "must be > 0")
+        if not 0 <= self.refine_min_cos < 1:
+            raise bad("refine_min_cos", "must be in [0, 1)")
         if not 0 <= self.refine_outlier < 1:
             raise bad("refine_outlier", "must be in [0, 1)")
         if self.refine_gtol <= 0:
@@ -284,7 +293,8 @@ class EstimatorConfig:
         """
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
-            refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, stop_support=0,
+            refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, refine_min_cos=0.0,
+            stop_support=0,
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from surfemb_core.pose.kernels import sample_in_blocks_kernel
+from surfemb_core.pose.kernels import exp_sums_kernel, sample_in_blocks_kernel
 
 BLOCK = 64  # keys per sampling block
 # Logits relative to a pixel's reference are clamped here (in nats; the tiles use it in bits)
@@ -47,6 +47,9 @@ REF_STRIDE = 16  # every REF_STRIDE-th key gives each pixel's reference logit
 LOG2E = 1.4426950408889634
 _FLOOR_BITS = EXP_FLOOR * LOG2E
 _MIN_EXP2 = -126.0  # below, float32 results are denormal (slow arithmetic)
+# Above, the compiled tile marks a row for the exact recomputation (h^3 = 2^(3 x) must stay
+# finite): a logit more than about 55 nats above the row's reference
+_MAX_HALF_BITS = 40.0
 
 
 def _normalisers_exact(
@@ -117,8 +120,20 @@ def normalisers(
     if half_power is not None:
         q_bits = q_bits * 0.5
     cp, ck = min(chunk_pixels, max(p, 1)), min(chunk_keys, m_pad)
-    buf = queries.new_empty(cp, ck)
+    buf = queries.new_empty(cp * ck)
     buf_g = queries.new_empty(cp, ck) if gamma is not None else None
+    # CPU, float32, gamma one of the three: the exponentials and sums of a tile in one
+    # compiled pass over it (kernels.exp_sums_kernel; 0.3 ns per logit, where torch's clamp,
+    # exp2, products and block sums take 0.5); the matrix product stays torch's. Without
+    # gamma torch's three passes are as fast (0.08 s against 0.085 s on a sharp crop).
+    fused = (
+        exp_sums_kernel is not None
+        and queries.device.type == "cpu"
+        and queries.dtype == torch.float32
+        and half_power is not None
+    )
+    if fused:
+        total_np, block_np = total.numpy(), block.numpy()
     for i in range(0, p, chunk_pixels):
         qq = q_bits[i : i + chunk_pixels]
         n = qq.shape[0]
@@ -129,7 +144,12 @@ def normalisers(
             kk = kT[:, j : j + chunk_keys]
             w = kk.shape[1]
             bj = slice(j // BLOCK, (j + w) // BLOCK)
-            s = torch.addmm(neg_r, qq, kk, out=buf[:n, :w])  # (x - r) log2 e [/ 2]
+            # (x - r) log2 e [/ 2], in a C-contiguous (n, w) view of the buffer
+            s = torch.addmm(neg_r, qq, kk, out=buf[: n * w].view(n, w))
+            if fused:
+                exp_sums_kernel(s.numpy(), 0.5 * _FLOOR_BITS, _MAX_HALF_BITS, half_power,
+                                total_np[i : i + n], block_np[i : i + n], j // BLOCK)  # fmt: skip
+                continue
             if half_power is not None:
                 h = s.clamp_(min=0.5 * _FLOOR_BITS).exp2_()
                 e = torch.mul(h, h, out=buf_g[:n, :w])

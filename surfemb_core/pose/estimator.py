@@ -962,6 +962,7 @@ class PoseEstimator:
                 max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, n_points,
                 cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys, image=image, valid=valid,
                 hess_inv0=hess, info=info, outlier=cfg.refine_outlier,
+                min_cos=cfg.refine_min_cos,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None

@@ -1,8 +1,9 @@
 """Compiled CPU kernels (Numba) for the estimator's per-element loops.
 
-Five loops: the refinement objective (:func:`refine_sums`), the refinement's visible surface
+Six loops: the refinement objective (:func:`refine_sums`), the refinement's visible surface
 (``visible_points_kernel``), the scoring z-buffers (``zbuffer_indices_kernel``), ``s_C``
-(``corr_scores_kernel``) and the in-block key draws (``sample_in_blocks_kernel``). In torch or
+(``corr_scores_kernel``), the in-block key draws (``sample_in_blocks_kernel``) and the
+exponential sums of the softmax normalisers (``exp_sums_kernel``). In torch or
 NumPy each is a dozen or more array operations per element, each a pass over memory plus a
 fixed call overhead; fused, each element is touched once. The torch / NumPy implementations
 they replace stay beside their callers: they are the references the tests hold the kernels
@@ -32,9 +33,15 @@ if not os.environ.get("SURFEMB_NO_NUMBA"):  # set (to anything) to force the tor
         numba = None
 
 
-def _compile(fn):
-    """``fn`` compiled by Numba (disk-cached, releasing the GIL), or None without Numba."""
-    return numba.njit(cache=True, nogil=True)(fn) if HAVE_NUMBA else None
+def _compile(fn, fastmath: bool = False):
+    """``fn`` compiled by Numba (disk-cached, releasing the GIL), or None without Numba.
+
+    ``fastmath`` lets LLVM reassociate float sums (vectorised reductions); only for kernels
+    whose inputs are finite and whose sums need no particular order.
+    """
+    if not HAVE_NUMBA:
+        return None
+    return numba.njit(cache=True, nogil=True, fastmath=fastmath)(fn)
 
 
 def _refine_sums_py(
@@ -267,6 +274,96 @@ def _sample_in_blocks_py(
 sample_in_blocks_kernel = _compile(_sample_in_blocks_py)
 
 
+# 2^f on [-1/2, 1/2]: degree-5 polynomial fitted to the relative error (Lawson's iterations);
+# max relative error 7.5e-8 in exact arithmetic, 2.4e-7 in float32 Horner (torch's exp2: ~1e-7)
+_P2 = (
+    1.0000000716554325, 0.6931469670620418, 0.2402211972007473,
+    0.05550713276094454, 0.009675541540085195, 0.001327647173699889,
+)  # fmt: skip
+
+
+def _exp_sums_py(
+    s: np.ndarray,
+    lo: float,
+    hi: float,
+    power: int,
+    total: np.ndarray,
+    block: np.ndarray,
+    b0: int,
+) -> None:
+    """The exponential sums of one normaliser tile (``distributions.normalisers``), fused.
+
+    Per logit ``x`` (in bits, or half bits when ``power`` > 0) clamped to ``[lo, hi]``:
+    ``h = 2^x`` by range reduction (``x = n + f``, ``|f| <= 1/2``: a polynomial for ``2^f``
+    and the exponent bits for ``2^n``). ``power`` 0: ``total += sum h``. ``power`` 1, 2, 3:
+    ``total += sum h^2`` and each block of 64 keys gets ``sum h^power`` (``exp(x)`` and
+    ``exp(gamma x)`` for gamma 0.5, 1, 1.5 from one exponential). A row with a logit above
+    ``hi`` gets ``total = inf`` (the caller recomputes it exactly).
+
+    Args:
+        s: (n, w) float32 C-contiguous logits relative to each row's reference, ``w`` a
+            multiple of 64.
+        lo, hi: clamp, bits; ``2^lo`` (``2^(3 lo)`` for power 3) must be a normal float32
+            and ``hi + 127 < 255``.
+        power: 0 (no block masses) or 1..3.
+        total: (n,) float32, accumulated into.
+        block: (n, B) float32; columns ``b0 .. b0 + w / 64`` are written (power > 0).
+        b0: first block column of the tile.
+    """
+    n_rows, w = s.shape
+    nb = w // 64
+    c0, c1, c2 = np.float32(_P2[0]), np.float32(_P2[1]), np.float32(_P2[2])
+    c3, c4, c5 = np.float32(_P2[3]), np.float32(_P2[4]), np.float32(_P2[5])
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    half = np.float32(0.5)
+    poly = np.empty(64, np.float32)
+    ebits = np.empty(64, np.int32)
+    scale = ebits.view(np.float32)  # 2^n, built in the exponent bits
+    for i in range(n_rows):
+        acc = 0.0
+        over = 0
+        for b in range(nb):
+            j0 = b * 64
+            for k in range(64):
+                x = s[i, j0 + k]
+                over += x > hi32  # a count, not a running maximum: this loop vectorises
+                x = min(max(x, lo32), hi32)
+                nn = np.floor(x + half)
+                f = x - nn
+                poly[k] = ((((c5 * f + c4) * f + c3) * f + c2) * f + c1) * f + c0
+                ebits[k] = (np.int32(nn) + 127) << 23
+            te = np.float32(0.0)
+            tg = np.float32(0.0)
+            # one loop per power (a branch inside the loop measured 3x slower)
+            if power == 0:
+                for k in range(64):
+                    te += poly[k] * scale[k]
+            elif power == 3:
+                for k in range(64):
+                    h = poly[k] * scale[k]
+                    e2 = h * h
+                    te += e2
+                    tg += e2 * h
+            elif power == 2:
+                for k in range(64):
+                    h = poly[k] * scale[k]
+                    e2 = h * h
+                    te += e2
+                    tg += e2
+            else:
+                for k in range(64):
+                    h = poly[k] * scale[k]
+                    te += h * h
+                    tg += h
+            if power > 0:
+                block[i, b0 + b] = tg
+            acc += te
+        total[i] = np.inf if over > 0 else total[i] + acc
+
+
+exp_sums_kernel = _compile(_exp_sums_py, fastmath=True)
+
+
 def _visible_points_py(
     R: np.ndarray,
     t: np.ndarray,
@@ -413,4 +510,6 @@ def warm_up_kernels() -> None:
         np.zeros((1, 4), np.int32), np.zeros((2, e), f32), np.zeros((4, e, 9), f32),
         np.zeros(1, f32),
     )  # fmt: skip
+    exp_sums_kernel(np.zeros((1, 64), f32), -40.0, 40.0, 3, np.zeros(1, f32),
+                    np.zeros((1, 1), f32), 0)  # fmt: skip
     _warm = True

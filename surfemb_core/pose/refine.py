@@ -405,6 +405,43 @@ def refinement_image(
     )
 
 
+def _frontal(
+    vis: torch.Tensor,
+    R: np.ndarray,
+    t: np.ndarray,
+    points: torch.Tensor,
+    normals: torch.Tensor,
+    min_cos: float,
+) -> torch.Tensor:
+    """The visible points seen at least ``min_cos`` head-on (cosine of the angle between the
+    normal and the line of sight), or all of them when fewer than a quarter would remain.
+
+    Why: a point near the silhouette projects onto an edge pixel, whose bilinear
+    neighbourhood mixes in background queries. Its likelihood is then low at the true pose
+    and rises when the projection shrinks inwards, so grazing points bias the optimum
+    towards a smaller, farther pose (on noise-free oracle crops of the mug: depth +0.8 to
+    3.4 % of the diameter with every visible point, 0.4 to 1.5 % without those below 0.15).
+
+    Args:
+        vis: (n,) long indices of visible points.
+        R, t: pose, (3, 3) and (3,) mm.
+        points, normals: (M, 3) surface samples and unit normals, object frame.
+        min_cos: threshold in (0, 1).
+
+    Returns:
+        (n',) long indices, a subset of ``vis`` in its order.
+    """
+    Rt = torch.from_numpy(np.asarray(R)).to(points.device, torch.float64)
+    tt = torch.from_numpy(np.asarray(t)).to(points.device, torch.float64)
+    cam = points[vis].double() @ Rt.T + tt
+    nrm = normals[vis].double() @ Rt.T
+    cos = -(cam * nrm).sum(dim=1) / cam.norm(dim=1).clamp_min(1e-9)
+    keep = cos >= min_cos
+    if 4 * int(keep.sum()) < vis.numel() or int(keep.sum()) < 3:
+        return vis
+    return vis[keep]
+
+
 def refine_pose(
     R0: np.ndarray,
     t0: np.ndarray,
@@ -428,6 +465,7 @@ def refine_pose(
     hess_inv0: np.ndarray | None = None,
     info: dict | None = None,
     outlier: float = 0.0,
+    min_cos: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -452,6 +490,9 @@ def refine_pose(
         outlier: weight of the uniform outlier component of the robust objective
             (:class:`RefineProblem`; 0 = the authors' objective). The returned
             log-likelihoods are those of the objective used.
+        min_cos: leave out visible points seen more obliquely than this (cosine between the
+            normal and the line of sight; ``EstimatorConfig.refine_min_cos``), unless fewer
+            than a quarter of the visible points would remain.
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_explore_rounds``).
@@ -464,6 +505,8 @@ def refine_pose(
     vis = visible_points(R0, t0, points, normals, K, h, w, 0.05 * diameter, valid)
     if vis.numel() < 3:
         return None
+    if min_cos > 0:
+        vis = _frontal(vis, R0, t0, points, normals, min_cos)
     if vis.numel() > max_points:
         vis = vis[torch.linspace(0, vis.numel() - 1, max_points, device=vis.device).long()]
     p = points[vis].double()

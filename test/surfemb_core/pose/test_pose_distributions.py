@@ -58,6 +58,31 @@ def test_normalisers_match_logsumexp(scale, gamma):
     assert none is None and torch.allclose(lse_only, lse, rtol=0, atol=2e-6 * max(1.0, scale))
 
 
+@pytest.mark.parametrize("gamma", [None, 0.5, 1.0, 1.5])
+@pytest.mark.parametrize("scale", [1.0, 80.0])
+def test_compiled_exp_sums_equal_torch(scale, gamma, monkeypatch):
+    """The compiled tile pass (polynomial 2^x) gives torch's exp2 values: lse to 1e-6
+    relative, the block masses to 2e-6 relative where above the clamp; pixels and keys not
+    multiples of the tile (a short last tile of each)."""
+    from surfemb_core.pose import distributions as D
+
+    if D.exp_sums_kernel is None:
+        pytest.skip("numba not installed")
+    q, k = _problem(scale, p=37, m=2500)
+    qf, ka = q.float(), augment_keys(k.float())
+    lse, bl = normalisers(qf, ka, gamma, chunk_pixels=16, chunk_keys=1024)
+    monkeypatch.setattr(D, "exp_sums_kernel", None)
+    lse_t, bl_t = normalisers(qf, ka, gamma, chunk_pixels=16, chunk_keys=1024)
+    assert torch.allclose(lse, lse_t, rtol=0, atol=1e-6 * max(1.0, scale))
+    if gamma is None:
+        assert bl is None and bl_t is None
+        return
+    # relative agreement of the block masses that are not clamped (log-mass above the floor)
+    live = bl_t > bl_t.amax(dim=1, keepdim=True) + gamma * EXP_FLOOR + 10
+    assert live.any(dim=1).all()
+    assert torch.allclose(bl[live], bl_t[live], rtol=0, atol=2e-6 * max(1.0, scale))
+
+
 def test_normalisers_fall_back_when_the_reference_misses_the_maximum():
     """A key off the reference grid that dominates by more than the float range: the rows it
     overflows are recomputed exactly, the others keep the one-pass values."""
