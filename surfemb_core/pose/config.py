@@ -71,7 +71,10 @@ class EstimatorConfig:
             denominator of the refinement objective at full resolution (the authors used 4096).
         refine_norm_stride: the denominator image is evaluated every this many pixels and
             interpolated bilinearly in between.
-        refine_max_points: at most this many visible surface points in the refinement objective.
+        refine_max_points: at most this many visible surface points in the refinement objective
+            (15,000 since 2026-12-24, 5,000 before: on 30 crops, soft distributions' recall
+            0.87 -> 0.97 and the symmetric can's 0.97 -> 1.00; lower median MSPD on most sharp
+            conditions; about 0.02 s more per crop. 10,000 lost three can crops of 30).
         refine_outlier: robust refinement: each visible point's likelihood is the mixture
             ``(1 - refine_outlier) p(c | q) + refine_outlier / |S|``, so points whose
             correspondence is worse than uniform (occluders, strong noise under a confident
@@ -81,8 +84,11 @@ class EstimatorConfig:
             refinement objective (cosine between the surface normal and the line of sight;
             all are kept when fewer than a quarter would remain). Points near the silhouette
             project onto edge pixels whose bilinear neighbourhood mixes in background, which
-            biases the optimum towards a smaller, farther pose. 0 keeps every visible point
-            (the authors).
+            biases the optimum towards a smaller, farther pose. 0 (default) keeps every
+            visible point, as the authors do. 0.15 lowered the median MSPD on 9 of 12
+            benchmark conditions (sharp 0.63 -> 0.51 px) but raised it on the symmetric can
+            on three seeds (1.29 -> 1.80 px on seed 0): where the keys are symmetric, the
+            silhouette points are what fixes the width, so it stays off.
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
@@ -171,7 +177,7 @@ class EstimatorConfig:
     refine_max_iter: int = 50
     refine_norm_keys: int = 4_096
     refine_norm_stride: int = 2
-    refine_max_points: int = 5_000
+    refine_max_points: int = 15_000
     refine_gtol: float = 1e-4
     refine_outlier: float = 0.1
     refine_min_cos: float = 0.0

@@ -553,3 +553,27 @@ def test_compiled_visible_points_equal_torch(mug, monkeypatch):
         a, b = set(fast.tolist()), set(ref.tolist())
         assert len(b) > 500
         assert len(a ^ b) <= 0.002 * len(b)  # float rounding at pixel edges and the tolerance
+
+
+def test_refine_min_cos_keeps_exactly_the_frontal_points():
+    """``refine_min_cos``'s selection against a per-point loop on a sphere: the visible points
+    whose normal is within acos(min_cos) of the line of sight, in their order; every point
+    when fewer than a quarter would remain."""
+    from surfemb_core.pose.refine import _frontal
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(400, 3))
+    n = p / np.linalg.norm(p, axis=1, keepdims=True)
+    pts, nrm = torch.from_numpy(50.0 * n).float(), torch.from_numpy(n).float()
+    R, t = np.eye(3), np.array([5.0, -3.0, 400.0])
+    vis = torch.from_numpy(np.flatnonzero(n[:, 2] < 0))  # the hemisphere facing the camera
+    for min_cos in (0.15, 0.5):
+        want = []
+        for i in vis.tolist():
+            cam = pts[i].double().numpy() @ R.T + t
+            cos = -float(np.dot(nrm[i].double().numpy() @ R.T, cam)) / np.linalg.norm(cam)
+            if cos >= min_cos:
+                want.append(i)
+        got = _frontal(vis, R, t, pts, nrm, min_cos).tolist()
+        assert got == want and 0 < len(got) < len(vis)
+    assert _frontal(vis, R, t, pts, nrm, 0.97).tolist() == vis.tolist()  # 3 to 1/4 left
