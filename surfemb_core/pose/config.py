@@ -66,7 +66,8 @@ class EstimatorConfig:
             already penalises, see the difference.
         background_norm_keys: size of that key subset.
         refine: refine the best hypothesis.
-        refine_max_iter: BFGS iteration limit.
+        refine_max_iter: BFGS iteration limit (100 since 2026-12-24, with
+            ``refine_explore_iter`` 60; 50 and 30 before: see ``refine_explore_iter``).
         refine_norm_keys: keys (evenly spread subset) used to estimate the per-pixel softmax
             denominator of the refinement objective at full resolution (the authors used 4096).
         refine_norm_stride: the denominator image is evaluated every this many pixels and
@@ -136,6 +137,11 @@ class EstimatorConfig:
         refine_explore_iter: BFGS iteration limit of an exploration refinement (it only has
             to reach its basin; the final refinement of the winner starts from the
             exploration's inverse-Hessian estimate and runs up to ``refine_max_iter``).
+            60 since 2026-12-24 (30 before; with ``refine_max_iter`` 100 instead of 50): the
+            rounds stopped at their limit in about two thirds of the crops. Measured on 10 +
+            10 + 30 benchmark crops (seeds 0, 1, 2): six more crops within 0.1 d (thin plate
+            +3, held-out +2, small +2, overlapping parts +1, confident mask +1, symmetric can
+            -3) and lower median MSPD on most conditions, for about 0.05 s per crop.
         refine_select: criterion that picks among the refined candidates: ``"score"`` (the
             hypothesis score ``s_M / log 2 + s_C / log |S|`` re-evaluated at the refined
             pose: the same criterion as hypothesis ranking, with the mask term that makes
@@ -174,7 +180,7 @@ class EstimatorConfig:
     exact_background_normalisers: bool = False
     background_norm_keys: int = 4_096
     refine: bool = True
-    refine_max_iter: int = 50
+    refine_max_iter: int = 100
     refine_norm_keys: int = 4_096
     refine_norm_stride: int = 2
     refine_max_points: int = 15_000
@@ -193,7 +199,7 @@ class EstimatorConfig:
     refine_top_k: int = 1
     refine_explore_rounds: int = 3
     refine_explore_points: int = 1_500
-    refine_explore_iter: int = 30
+    refine_explore_iter: int = 60
     refine_select: str = "score"
     distinct_angle_deg: float = 15.0
     distinct_translation: float = 0.1
