@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,15 @@ from surfemb_core.pose.kernels import refine_sums, visible_points_kernel
 from surfemb_core.pose.scoring import zbuffer
 
 logger = logging.getLogger(__name__)
+
+# BFGS's Wolfe line search sometimes gives up near the optimum, where the objective is flat to
+# float precision; SciPy then warns and stops or takes its fallback step. The refinement keeps
+# the start if the result is worse (``refine_pose``), so the warning says nothing a user can act
+# on; it is silenced for this message from SciPy's optimiser only.
+warnings.filterwarnings(
+    "ignore", message="The line search algorithm did not converge", category=RuntimeWarning,
+    module=r"scipy\.optimize\.",
+)  # fmt: skip
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
