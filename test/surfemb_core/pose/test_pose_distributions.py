@@ -132,3 +132,32 @@ def test_compiled_in_block_sampling_equals_torch(scale, monkeypatch):
     ref = D.sample_in_blocks(q.float()[rows], ka, blocks, 1.5, torch.Generator().manual_seed(1))
     assert bool((fast // BLOCK == blocks).all()) and int(fast.max()) < k.shape[0]
     assert float((fast != ref).float().mean()) < 2e-3
+
+
+@pytest.mark.parametrize("power", [0, 1, 2, 3])
+def test_exp_sums_kernel_against_numpy(power):
+    """The compiled tile pass against float64 NumPy on a tiny tile: the clamp at ``lo``, the
+    row sums of ``h^2`` (``h`` for power 0), the block sums of ``h^power``, and ``inf`` for a
+    row with a logit above ``hi``."""
+    import numpy as np
+
+    from surfemb_core.pose.kernels import exp_sums_kernel
+
+    if exp_sums_kernel is None:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(power)
+    s = rng.uniform(-60.0, 8.0, size=(5, 128)).astype(np.float32)
+    s[4, 77] = 45.0  # above hi
+    s[1, 3] = -128.3  # below lo: unclamped, the exponent bits of 2^n would wrap to -inf
+    lo, hi = -41.0, 40.0
+    total = np.full(5, 0.5, np.float32)  # accumulated into
+    block = np.zeros((5, 3), np.float32)
+    exp_sums_kernel(s, lo, hi, power, total, block, 1)
+    h = 2.0 ** np.clip(s.astype(np.float64), lo, hi)
+    want_total = 0.5 + (h if power == 0 else h * h).sum(axis=1)
+    assert np.allclose(total[:4], want_total[:4], rtol=2e-6, atol=0)
+    assert np.isposinf(total[4])
+    if power > 0:
+        want_block = (h**power).reshape(5, 2, 64).sum(axis=2)
+        assert np.allclose(block[:, 1:], want_block, rtol=2e-6, atol=0)
+        assert (block[:, 0] == 0).all()
