@@ -55,6 +55,7 @@ ESTIMATOR_RANGES: dict[str, tuple] = {
     "refine_max_points": (1, 10_000_000),
     "refine_gtol": (1e-12, 1.0),
     "refine_min_cos": (0.0, 0.999),
+    "refine_silhouette": (0.0, 100.0),
     "depth_keep": (1e-3, 1.0),
     "depth_iterations": (1, 100),
     "chunk_pixels": (1, 1_000_000),

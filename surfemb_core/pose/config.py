@@ -90,6 +90,17 @@ class EstimatorConfig:
             benchmark conditions (sharp 0.63 -> 0.51 px) but raised it on the symmetric can
             on three seeds (1.29 -> 1.80 px on seed 0): where the keys are symmetric, the
             silhouette points are what fixes the width, so it stays off.
+        refine_silhouette: weight of the refinement's silhouette term
+            (``surfemb_core.pose.silhouette``): at the visible points on the projected
+            contour, the mask should say "object" a pixel inside and "background" a pixel
+            outside, a depth cue the correspondences lack (on the benchmark every failing crop
+            of five conditions had been 0.09-0.18 d too far). 0 (default, the authors'
+            objective): off. Measured 2026-12-24 at 1: the confident mask 0.90 -> 1.00, the
+            plate 0.87 -> 0.90, soft 0.97 -> 1.00 on 30 crops, median MSPD lower on most
+            conditions (soft 0.90 -> 0.64 px), 0.05-0.1 s more per crop; but the symmetric
+            can 1.00 -> 0.60 on one 10-crop seed (0.93 -> 0.90 on 30 crops), and at 0.3 still
+            -1 crop there. So it stays off until the can's failure is understood; turn it on
+            for objects without rotational symmetry.
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
@@ -187,6 +198,7 @@ class EstimatorConfig:
     refine_gtol: float = 1e-4
     refine_outlier: float = 0.1
     refine_min_cos: float = 0.0
+    refine_silhouette: float = 0.0
     depth_adjust: bool = True
     depth_keep: float = 0.8
     depth_iterations: int = 2
@@ -272,6 +284,8 @@ class EstimatorConfig:
             raise bad("min_mask_prob", "must be in [0, 1)")
         if self.score_points_per_pixel <= 0:
             raise bad("score_points_per_pixel", "must be > 0")
+        if not self.refine_silhouette >= 0:
+            raise bad("refine_silhouette", "must be >= 0")
         if not 0 <= self.refine_min_cos < 1:
             raise bad("refine_min_cos", "must be in [0, 1)")
         if not 0 <= self.refine_outlier < 1:
@@ -306,7 +320,7 @@ class EstimatorConfig:
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
             refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, refine_min_cos=0.0,
-            stop_support=0,
+            refine_silhouette=0.0, stop_support=0,
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

@@ -962,7 +962,8 @@ class PoseEstimator:
                 max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, n_points,
                 cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys, image=image, valid=valid,
                 hess_inv0=hess, info=info, outlier=cfg.refine_outlier,
-                min_cos=cfg.refine_min_cos,
+                min_cos=cfg.refine_min_cos, mask_logits=pc.mask,
+                silhouette=cfg.refine_silhouette,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None

@@ -24,6 +24,7 @@ import torch
 from surfemb_core.pose.distributions import augment_keys, normalisers
 from surfemb_core.pose.kernels import refine_sums, visible_points_kernel
 from surfemb_core.pose.scoring import zbuffer
+from surfemb_core.pose.silhouette import SilhouetteTerm, contour_term
 
 logger = logging.getLogger(__name__)
 
@@ -452,6 +453,25 @@ def _frontal(
     return vis[keep]
 
 
+def _with_silhouette(prob: RefineProblem, term: SilhouetteTerm):
+    """``prob.objective`` (negative mean log-likelihood) minus the silhouette term, with its
+    gradient, in the same six parameters."""
+    centroid = prob.centroid.double().cpu().numpy()
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        value, grad = prob.objective(theta)
+        R = rodrigues(theta[:3] / prob.scale)
+        a = term.y @ R.T
+        f, gX = term.sums(a + (centroid + theta[3:]), prob.K)
+        Mx = a.T @ gX
+        g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
+        g_w = left_jacobian(theta[:3] / prob.scale).T @ g_w / prob.scale
+        c = term.weight / term.n_points
+        return value - c * f, grad - c * np.concatenate([g_w, gX.sum(axis=0)])
+
+    return objective
+
+
 def refine_pose(
     R0: np.ndarray,
     t0: np.ndarray,
@@ -476,6 +496,8 @@ def refine_pose(
     info: dict | None = None,
     outlier: float = 0.0,
     min_cos: float = 0.0,
+    mask_logits: torch.Tensor | None = None,
+    silhouette: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -503,6 +525,11 @@ def refine_pose(
         min_cos: leave out visible points seen more obliquely than this (cosine between the
             normal and the line of sight; ``EstimatorConfig.refine_min_cos``), unless fewer
             than a quarter of the visible points would remain.
+        mask_logits: optional (H, W) mask logits of the crop, for the silhouette term.
+        silhouette: weight of the silhouette term (``surfemb_core.pose.silhouette``;
+            ``EstimatorConfig.refine_silhouette``); 0 or no ``mask_logits``: none. BFGS
+            maximises the correspondence log-likelihood plus this term; the returned
+            log-likelihoods are the correspondence part alone.
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_explore_rounds``).
@@ -517,6 +544,7 @@ def refine_pose(
         return None
     if min_cos > 0:
         vis = _frontal(vis, R0, t0, points, normals, min_cos)
+    vis_all = vis
     if vis.numel() > max_points:
         vis = vis[torch.linspace(0, vis.numel() - 1, max_points, device=vis.device).long()]
     p = points[vis].double()
@@ -547,8 +575,18 @@ def refine_pose(
         outlier=float(outlier),
         n_keys=int(keys.shape[0]),
     )
+    term = None
+    if silhouette > 0 and mask_logits is not None:
+        R0t = torch.from_numpy(np.asarray(R0)).to(points.device, torch.float64)
+        t0t = torch.from_numpy(np.asarray(t0)).to(points.device, torch.float64)
+        term = contour_term(
+            points[vis_all].double() @ R0t.T + t0t, normals[vis_all].double() @ R0t.T,
+            centroid, K, mask_logits, silhouette, len(vis_all), valid,
+        )  # fmt: skip
+    objective = prob.objective if term is None else _with_silhouette(prob, term)
     theta0 = np.zeros(6)
     f0, _ = prob.objective(theta0)
+    g0 = f0 if term is None else objective(theta0)[0]
     options: dict = {"maxiter": max_iter, "gtol": gtol}
     if hess_inv0 is not None and method == "BFGS":
         Hi = np.asarray(hess_inv0, dtype=np.float64)
@@ -564,10 +602,14 @@ def refine_pose(
             Hi = 0.5 * (Hi + Hi.T)
             if np.linalg.eigvalsh(Hi).min() > 0:
                 options["hess_inv0"] = Hi
-    res = scipy.optimize.minimize(prob.objective, theta0, jac=True, method=method, options=options)
-    theta = res.x if np.isfinite(res.fun) and res.fun <= f0 else theta0
+    res = scipy.optimize.minimize(objective, theta0, jac=True, method=method, options=options)
+    better = np.isfinite(res.fun) and res.fun <= g0
+    theta = res.x if better else theta0
     R, t = prob.pose(theta, R0, t0)
-    f1 = min(float(res.fun), f0) if np.isfinite(res.fun) else f0
+    if term is None:
+        f1 = float(res.fun) if better else f0
+    else:  # the correspondence part alone
+        f1 = prob.objective(theta)[0] if better else f0
     logger.debug("refine: %d points, %d iterations, %d evaluations", len(vis), res.nit, res.nfev)
     if info is not None:
         info.update(hess_inv=getattr(res, "hess_inv", None), nit=int(res.nit), n_points=len(vis))
