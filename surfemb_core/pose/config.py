@@ -95,12 +95,13 @@ class EstimatorConfig:
             contour, the mask should say "object" a pixel inside and "background" a pixel
             outside, a depth cue the correspondences lack (on the benchmark every failing crop
             of five conditions had been 0.09-0.18 d too far). 0 (default, the authors'
-            objective): off. Measured 2026-12-24 at 1: the confident mask 0.90 -> 1.00, the
-            plate 0.87 -> 0.90, soft 0.97 -> 1.00 on 30 crops, median MSPD lower on most
-            conditions (soft 0.90 -> 0.64 px), 0.05-0.1 s more per crop; but the symmetric
-            can 1.00 -> 0.60 on one 10-crop seed (0.93 -> 0.90 on 30 crops), and at 0.3 still
-            -1 crop there. So it stays off until the can's failure is understood; turn it on
-            for objects without rotational symmetry.
+            objective): off. Measured 2026-12-24 at 1: on 30 crops the confident mask 0.90 ->
+            1.00, the plate 0.87 -> 0.90, soft 0.97 -> 1.00, but the can 0.93 -> 0.90 and the
+            36 px object 0.63 -> 0.60; on two 10-crop seeds +1 and -2 crops; median MSPD lower
+            on most conditions (soft 0.87 -> 0.60 px) but the plate's 0.94 -> 1.14 px on one
+            seed; about 0.08 s more per crop. It is off by default because it is not robust
+            to occlusion: where an occluder hides part of the contour, a network's (visible)
+            mask says background there and the term pulls the pose towards the visible part.
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
