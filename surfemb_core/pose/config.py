@@ -97,7 +97,7 @@ class EstimatorConfig:
             of five conditions had been 0.09-0.18 d too far). 0 (default, the authors'
             objective): off. Measured 2026-12-24 at 1: on 30 crops the confident mask 0.90 ->
             1.00, the plate 0.87 -> 0.90, soft 0.97 -> 1.00, but the can 0.93 -> 0.90 and the
-            36 px object 0.63 -> 0.60; on two 10-crop seeds +1 and -2 crops; median MSPD lower
+            36 px object 0.63 -> 0.60; on two 10-crop seeds 0 and -1 crops net; median MSPD lower
             on most conditions (soft 0.87 -> 0.60 px) but the plate's 0.94 -> 1.14 px on one
             seed; about 0.08 s more per crop. It is off by default because it is not robust
             to occlusion: where an occluder hides part of the contour, a network's (visible)
