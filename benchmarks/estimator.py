@@ -11,8 +11,10 @@ conditions (``CONDITIONS``): sharp and soft distributions (query scale 5-25, noi
 signal), Poisson-disk and area-uniform samples, a mesh of overlapping parts (interior samples),
 a thin plate, a small object (<= 40 px), truncation at the crop border, a confident mask over
 strong-noise occluded queries, a rotationally symmetric can (recall up to symmetry), RGB-D with a
-10 % depth error, and the issue's held-out mix (overlapping parts, area-uniform samples, scale
-25, noise 1.1 per dimension, mask +-4, a strong-noise band).
+10 % depth error, the issue's held-out mix (overlapping parts, area-uniform samples, scale
+25, noise 1.1 per dimension, mask +-4, a strong-noise band), and a real occluder (the same
+strong-noise band, but the mask is that of the visible part, with edges blurred by 1.5 px as a
+trained mask head's are).
 
 Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best hypothesis
 (before refinement) and of the final pose, median wall and CPU seconds per crop. ``default`` is
@@ -79,6 +81,11 @@ CONDITIONS: dict[str, dict] = {
         crop=dict(query_scale=25.0, noise=1.1 * np.sqrt(E) / 25.0, mask_logit=4.0, band=0.25,
                   band_noise=25.0 * STRONG),
         sharp=False,
+    ),  # fmt: skip
+    # appended: a condition's seed follows its index here
+    "occluded_visible_mask": dict(
+        obj="mug", crop=dict(query_scale=20.0, band=0.35, band_noise=20.0 * STRONG,
+                             band_visible=True, mask_blur=1.5),
     ),  # fmt: skip
 }
 

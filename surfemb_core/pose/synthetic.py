@@ -8,7 +8,8 @@ noise while the mask still says "object"). The estimator should then recover the
 Harder conditions (``make_oracle_crop`` keywords; ``benchmarks/estimator.py`` combines them):
 soft distributions (``query_scale`` 5, ``noise`` up to 1 = noise norm equal to the signal's),
 a strong-noise occluder (``band_noise``), small objects (``span``), truncation at the crop
-border (``truncate``), a noisy depth crop (``depth_noise``); objects with interior or
+border (``truncate``), a real occluder whose mask is the visible part (``band_visible``), soft
+mask edges (``mask_blur``), a noisy depth crop (``depth_noise``); objects with interior or
 overlapping parts (:func:`multipart_object`) and thin plates (:func:`plate_object`).
 """
 
@@ -18,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.ndimage
 
 from surfemb_core.geometry.pose import Pose
 from surfemb_core.geometry.rotations import random_rotations
@@ -128,6 +130,8 @@ def make_oracle_crop(
     depth_noise: float | None = None,
     depth_dropout: float = 0.0,
     pose: Pose | None = None,
+    band_visible: bool = False,
+    mask_blur: float = 0.0,
 ) -> OracleCrop:
     """Render an object at a random pose into a crop and build oracle network outputs.
 
@@ -162,6 +166,11 @@ def make_oracle_crop(
             times ``1 + depth_noise * N(0, 1)`` per pixel (0 outside the silhouette).
         depth_dropout: fraction of the object's depth pixels set invalid (0).
         pose: optional fixed ground-truth pose instead of a random one (tracking sequences).
+        band_visible: the band is a real occluder: the mask logits say "background" there
+            too (the mask of the visible part, as a trained mask head predicts), where by
+            default they still say "object" (a confident mask over occluded queries).
+        mask_blur: standard deviation (pixels) of a Gaussian blur of the mask logits: a
+            trained mask head is soft for a pixel or two at the silhouette (0 = a step).
 
     Returns:
         An ``OracleCrop``.
@@ -205,7 +214,10 @@ def make_oracle_crop(
         y0 = int(rng.integers(ys[0], max(ys[0] + 1, ys[-1] - hgt + 1)))
         std = 1.0 if band_noise is None else band_noise
         queries[y0 : y0 + hgt] = rng.normal(0.0, std, size=(hgt, res, e)).astype(np.float32)
-    mask_logits = np.where(mask, mask_logit, -mask_logit).astype(np.float32)
+    seen = mask.copy()
+    if band > 0 and band_visible and mask.any():
+        seen[y0 : y0 + hgt] = False
+    mask_logits = np.where(seen, mask_logit, -mask_logit).astype(np.float32)
     if truncate > 0 and mask.any():
         xs = np.nonzero(mask.any(axis=0))[0]
         x_cut = int(round(xs[-1] + 1 - truncate * (xs[-1] - xs[0] + 1)))
@@ -214,6 +226,10 @@ def make_oracle_crop(
             0.0, noise * query_scale / np.sqrt(e), size=(res, res - x_cut, e)
         ).astype(np.float32)
         mask_logits[:, x_cut:] = -mask_logit
+    if mask_blur > 0:
+        mask_logits = scipy.ndimage.gaussian_filter(
+            mask_logits, mask_blur, mode="nearest"
+        ).astype(np.float32)
     depth = depth.astype(np.float32)
     valid = None
     if truncate > 0 and mask.any():

@@ -1,0 +1,75 @@
+"""The oracle crop's occluder and mask options (``surfemb_core.pose.synthetic``)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import surfemb_core
+from surfemb_core.objects.model import load_bop_models
+from surfemb_core.objects.sampling import even_surface_samples
+from surfemb_core.pose.synthetic import fourier_key_fn, make_oracle_crop
+
+ASSETS = Path(surfemb_core.__file__).parent / "assets" / "objects"
+
+
+@pytest.fixture(scope="module")
+def mug_samples():
+    obj = load_bop_models(ASSETS)[1]
+    return obj, even_surface_samples(obj, 4_000)
+
+
+def _crop(mug_samples, **kw):
+    obj, ss = mug_samples
+    return make_oracle_crop(
+        np.random.default_rng(3), ss.points, ss.normals, obj.diameter, fourier_key_fn(12),
+        obj.normalize, res=96, **kw,
+    )  # fmt: skip
+
+
+def test_band_visible_is_the_visible_mask(mug_samples):
+    """A real occluder: the mask says background on its rows, where the confident-mask band
+    still says object; the queries and the ground truth are the same."""
+    conf = _crop(mug_samples, band=0.3, band_noise=5.0)
+    seen = _crop(mug_samples, band=0.3, band_noise=5.0, band_visible=True)
+    np.testing.assert_array_equal(conf.obs.queries, seen.obs.queries)
+    np.testing.assert_array_equal(conf.mask, seen.mask)
+    assert np.all((conf.obs.mask_logits > 0) == conf.mask)
+    hidden = conf.mask & (seen.obs.mask_logits < 0)
+    assert hidden.any()
+    rows = np.nonzero(hidden.any(axis=1))[0]
+    # the hidden pixels are exactly the object's pixels in a band of consecutive rows
+    assert np.array_equal(rows, np.arange(rows[0], rows[-1] + 1))
+    np.testing.assert_array_equal(hidden[rows], conf.mask[rows])
+    assert np.all((seen.obs.mask_logits > 0) == (conf.mask & ~hidden))
+
+
+def test_mask_blur_softens_only_the_border(mug_samples):
+    sharp = _crop(mug_samples, band=0.0)
+    soft = _crop(mug_samples, band=0.0, mask_blur=1.5)
+    m = sharp.mask
+    assert set(np.unique(sharp.obs.mask_logits)) == {-6.0, 6.0}
+    # deep inside and far outside unchanged; at the border strictly between the two levels
+    inner = ~_dilate(~m, 8)
+    outer = ~_dilate(m, 8)
+    np.testing.assert_allclose(soft.obs.mask_logits[inner], 6.0, atol=1e-3)
+    np.testing.assert_allclose(soft.obs.mask_logits[outer], -6.0, atol=1e-3)
+    border = m & ~_erode(m)
+    assert np.all(np.abs(soft.obs.mask_logits[border]) < 6.0 - 1e-3)
+    # the 0-level set stays at the silhouette: signs agree except within two pixels of it
+    # (a thin part of the point-rendered mask may lose a pixel)
+    far = ~(_dilate(m, 2) & _dilate(~m, 2))
+    assert np.all((soft.obs.mask_logits[far] > 0) == m[far])
+
+
+def _dilate(m: np.ndarray, r: int) -> np.ndarray:
+    out = m.copy()
+    for _ in range(r):
+        out = out | np.roll(out, 1, 0) | np.roll(out, -1, 0) | np.roll(out, 1, 1) | np.roll(
+            out, -1, 1
+        )
+    return out
+
+
+def _erode(m: np.ndarray) -> np.ndarray:
+    return ~_dilate(~m, 1)
