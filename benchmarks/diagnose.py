@@ -9,12 +9,13 @@ with the estimator's refinement objective (the same points, iterations and robus
 ``refine_pose``) and compared:
 
 - ``ok``: the estimate is within MSSD 0.1 d.
-- ``search``: it is not, but the refined truth stays within 0.1 d and reaches a higher mean
-  log-likelihood than the refined estimate: the objective prefers the truth, the search did
-  not get there.
-- ``objective``: the refined truth leaves the 0.1 d ball or ends with a lower likelihood than
-  the refined estimate: this objective does not single out the truth on this crop, so no
-  search can fix it.
+- ``search``: it is not, but either refining the estimate once more (the visible surface
+  re-selected there) brings it within 0.1 d, or the refined truth stays within 0.1 d and
+  reaches a higher mean log-likelihood than the refined estimate: the objective prefers a
+  pose near the truth, the search stopped short of it.
+- ``objective``: neither: the refined truth leaves the 0.1 d ball or ends with a lower
+  likelihood than the refined estimate, which stays out: this objective does not single out
+  the truth on this crop, so no search can fix it.
 
 Per failing crop it also prints the depth error (``dz / d``, positive = too far), the rotation
 of the symmetry axis for symmetric objects, and the ranks of the hypotheses within 0.2 d.
@@ -47,6 +48,7 @@ def _refine(cfg: EstimatorConfig, crop, surface, pose: Pose):
         cfg.refine_max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, cfg.refine_max_points,
         cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys, valid=valid,
         outlier=cfg.refine_outlier, min_cos=cfg.refine_min_cos,
+        mask_logits=as_t(obs.mask_logits), silhouette=cfg.refine_silhouette,
     )  # fmt: skip
     if out is None:
         return pose, -np.inf
@@ -93,16 +95,17 @@ def main(argv: list[str] | None = None) -> dict:
             counts["ok"] += 1
             continue
         truth_ref, ll_t = _refine(cfg, c, scene.surface, c.pose)
-        _, ll_e = _refine(cfg, c, scene.surface, r.pose)
-        e_t = err(truth_ref, c.pose)
-        kind = "search" if e_t < 0.1 and ll_t > ll_e else "objective"
+        est_ref, ll_e = _refine(cfg, c, scene.surface, r.pose)
+        e_t, e_e = err(truth_ref, c.pose), err(est_ref, c.pose)
+        kind = "search" if (e_t < 0.1 and ll_t > ll_e) or e_e < 0.1 else "objective"
         counts[kind] += 1
         H = r.hypotheses
         n = min(len(H.score), 200)
         good = [j for j in range(n) if err(H.pose(j), c.pose) < 0.2][:8]
         dz = (r.pose.t_cam_obj[2] - c.pose.t_cam_obj[2]) / d
         line = (f"{i:3d} {kind:9s} MSSD {e:.3f} d, dz {dz:+.3f} d | refined truth: MSSD "
-                f"{e_t:.3f} d, ll {ll_t:.4f} against the estimate's {ll_e:.4f} nats/point | "
+                f"{e_t:.3f} d, ll {ll_t:.4f} against the estimate's {ll_e:.4f} nats/point "
+                f"(refined once more: MSSD {e_e:.3f} d) | "
                 f"hypotheses within 0.2 d at ranks {good}")  # fmt: skip
         if syms is not None:
             za = np.clip(c.pose.R_cam_obj[:, 2] @ r.pose.R_cam_obj[:, 2], -1.0, 1.0)

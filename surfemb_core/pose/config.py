@@ -66,8 +66,15 @@ class EstimatorConfig:
             already penalises, see the difference.
         background_norm_keys: size of that key subset.
         refine: refine the best hypothesis.
-        refine_max_iter: BFGS iteration limit (100 since 2026-12-24, with
-            ``refine_explore_iter`` 60; 50 and 30 before: see ``refine_explore_iter``).
+        refine_max_iter: BFGS iteration limit of the final refinement (the polish): 200 since
+            the second 2026-12-24 session (100 before, with ``refine_explore_iter`` 60; 50
+            and 30 before that: see ``refine_explore_iter``). At 100 the polish stopped at its
+            limit in 11 of 30 crops of the symmetric can: the depth direction is flat (a 0.1 d
+            depth error moves the silhouette by only one or two pixels). Measured: on 30
+            crops (seed 2) the can 0.93 -> 0.97, every other condition of seeds 0, 1 and 2
+            equal; the seed-1 can's median MSPD 1.09 -> 1.04 px; about 0.02 s more per crop.
+            SciPy's own BFGS limit, which the authors' code kept, is 1,200 for six
+            parameters.
         refine_norm_keys: keys (evenly spread subset) used to estimate the per-pixel softmax
             denominator of the refinement objective at full resolution (the authors used 4096).
         refine_norm_stride: the denominator image is evaluated every this many pixels and
@@ -94,14 +101,18 @@ class EstimatorConfig:
             (``surfemb_core.pose.silhouette``): at the visible points on the projected
             contour, the mask should say "object" a pixel inside and "background" a pixel
             outside, a depth cue the correspondences lack (on the benchmark every failing crop
-            of five conditions had been 0.09-0.18 d too far). 0 (default, the authors'
-            objective): off. Measured 2026-12-24 at 1: on 30 crops the confident mask 0.90 ->
-            1.00, the plate 0.87 -> 0.90, soft 0.97 -> 1.00, but the can 0.93 -> 0.90 and the
-            36 px object 0.63 -> 0.60; on two 10-crop seeds 0 and -1 crops net; median MSPD lower
-            on most conditions (soft 0.87 -> 0.60 px) but the plate's 0.94 -> 1.14 px on one
-            seed; about 0.08 s more per crop. It is off by default because it is not robust
-            to occlusion: where an occluder hides part of the contour, a network's (visible)
-            mask says background there and the term pulls the pose towards the visible part.
+            of five conditions had been 0.09-0.18 d too far). Contour points whose
+            correspondence is worse than a tenth of a uniform guess at the start (an occluder's
+            or confident noise's queries) are left out of it. 0 (default, the authors'
+            objective): off. Measured at 1 (second 2026-12-24 session, 30 crops of seed 2,
+            with ``refine_max_iter`` 200): the confident mask 0.90 -> 0.97, soft 0.97 -> 1.00,
+            a real occluder (visible mask) 1.00 -> 1.00 (0.97 before contour points were
+            checked against their correspondences), the plate and the 36 px object equal,
+            but the symmetric can 0.97 -> 0.87: its contour runs along the caps' sharp rims,
+            whose outermost surface samples lie inside the true outline, and the term pushes
+            them onto it (from the true pose it refines 1.6 % of the diameter too near, where
+            the correspondences alone are within 0.5 %). About 0.08 s more per crop. Off
+            because of the can.
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
@@ -192,7 +203,7 @@ class EstimatorConfig:
     exact_background_normalisers: bool = False
     background_norm_keys: int = 4_096
     refine: bool = True
-    refine_max_iter: int = 100
+    refine_max_iter: int = 200
     refine_norm_keys: int = 4_096
     refine_norm_stride: int = 2
     refine_max_points: int = 15_000

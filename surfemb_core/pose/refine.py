@@ -11,6 +11,7 @@ interpolation x pinhole projection x SO(3) left Jacobian), so each BFGS step cos
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import warnings
@@ -24,7 +25,11 @@ import torch
 from surfemb_core.pose.distributions import augment_keys, normalisers
 from surfemb_core.pose.kernels import refine_sums, visible_points_kernel
 from surfemb_core.pose.scoring import zbuffer
-from surfemb_core.pose.silhouette import SilhouetteTerm, contour_term
+from surfemb_core.pose.silhouette import (
+    CONTOUR_MIN_LL_OVER_UNIFORM,
+    SilhouetteTerm,
+    contour_term,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -453,6 +458,24 @@ def _frontal(
     return vis[keep]
 
 
+def _trusted(term: SilhouetteTerm, prob: RefineProblem, keys: torch.Tensor):
+    """``term`` over the contour points whose correspondence log-likelihood at the initial
+    pose is above ``log(1 / |S|) + CONTOUR_MIN_LL_OVER_UNIFORM`` (None if none is).
+
+    Args:
+        term: the silhouette term; ``term.index`` are rows of ``keys``.
+        prob: the refinement's problem (its image, intrinsics and centroid).
+        keys: (n, E) keys of the rows ``contour_term`` was given.
+    """
+    kc = keys[torch.from_numpy(term.index).to(keys.device)]
+    sub = dataclasses.replace(
+        prob, y=torch.from_numpy(term.y).to(prob.y),
+        keys=torch.cat([kc, kc.new_ones(len(kc), 1)], dim=1),
+    )  # fmt: skip
+    f = sub._forward(np.zeros(6))[0].cpu().numpy()
+    return term.subset(f > -math.log(prob.n_keys) + CONTOUR_MIN_LL_OVER_UNIFORM)
+
+
 def _with_silhouette(prob: RefineProblem, term: SilhouetteTerm):
     """``prob.objective`` (negative mean log-likelihood) minus the silhouette term, with its
     gradient, in the same six parameters."""
@@ -583,6 +606,8 @@ def refine_pose(
             points[vis_all].double() @ R0t.T + t0t, normals[vis_all].double() @ R0t.T,
             centroid, K, mask_logits, silhouette, len(vis_all), valid,
         )  # fmt: skip
+        if term is not None:
+            term = _trusted(term, prob, keys[vis_all])
     objective = prob.objective if term is None else _with_silhouette(prob, term)
     theta0 = np.zeros(6)
     f0, _ = prob.objective(theta0)

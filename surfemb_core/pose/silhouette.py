@@ -17,11 +17,17 @@ with ``m`` the mask logits sampled bilinearly, ``delta`` one pixel: just inside 
 mask should say "object", just outside "background". A pose too far moves the contour inwards
 and the outer sample onto object pixels, a pose too near the inner sample onto background; both
 cost. The contour and its normals are chosen at the start of each refinement (like the visible
-surface) and move with the pose.
+surface) and move with the pose. A contour point counts only where its correspondence is
+plausible at the start (``CONTOUR_MIN_LL_OVER_UNIFORM``, ``refine._trusted``): where an occluder
+hides the outline, a trained mask head says "background" over the hidden part, and the term
+would pull the pose towards the visible part; the occluder's queries give the hidden contour
+points a likelihood far below a uniform guess, so they are left out.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +40,10 @@ CONTOUR_MAX_COS = 0.3
 CONTOUR_PROBE_PX = 1.0
 # the mask is sampled this far inside and outside the contour, pixels
 DELTA_PX = 1.0
+# a contour point counts only where its correspondence log-likelihood at the start of the
+# refinement is at least this much above a uniform guess, log(1 / |S|): queries of an
+# occluder or of confident noise are far below it, so the mask is not trusted there
+CONTOUR_MIN_LL_OVER_UNIFORM = math.log(0.1)
 
 
 @dataclass(frozen=True)
@@ -49,6 +59,7 @@ class SilhouetteTerm:
             visible points the contour was taken from (as the correspondence sum is divided by
             its points: the balance of the two does not depend on ``refine_max_points``).
         n_points: number of visible points at the initial pose.
+        index: (n,) rows of the contour points in the arrays :func:`contour_term` was given.
     """
 
     y: np.ndarray
@@ -56,10 +67,22 @@ class SilhouetteTerm:
     logits: np.ndarray
     weight: float
     n_points: int
+    index: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return int(self.y.shape[0])
+
+    def subset(self, keep: np.ndarray) -> SilhouetteTerm | None:
+        """The term over the contour points where ``keep`` (n,) bool is True (None if none
+        is); the divisor ``n_points`` is unchanged."""
+        keep = np.asarray(keep, dtype=bool)
+        if not keep.any():
+            return None
+        return dataclasses.replace(
+            self, y=self.y[keep], normal2d=self.normal2d[keep],
+            index=None if self.index is None else self.index[keep],
+        )  # fmt: skip
 
     def sums(
         self, X: np.ndarray, K: np.ndarray
@@ -174,4 +197,5 @@ def contour_term(
         logits=m,
         weight=float(weight),
         n_points=int(n_points),
+        index=sel,
     )

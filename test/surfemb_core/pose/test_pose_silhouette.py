@@ -110,3 +110,36 @@ def test_refinement_objective_with_silhouette_matches_finite_differences():
         d[k] = 1e-6
         num[k] = (objective(theta + d)[0] - objective(theta - d)[0]) / 2e-6
     np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
+
+
+def test_contour_points_over_untrusted_correspondences_are_left_out():
+    """``refine._trusted``: a contour point counts only where its correspondence at the start
+    is no worse than a tenth of a uniform guess. Left of the principal point the queries give
+    the keys exactly the uniform likelihood, right of it 20 nats less (an occluder's or
+    confident noise's); the term keeps exactly the left half of a ring."""
+    from surfemb_core.pose.refine import RefineProblem, _trusted
+
+    e, n_keys, n = 4, 1000, 64
+    X, n2 = _ring(15.0 * 400.0 / F, 400.0, n=n)
+    centroid = np.array([0.0, 0.0, 400.0])
+    keys = torch.zeros(n, e, dtype=torch.float64)
+    keys[:, 0] = 1.0
+    # [q, -lse] per pixel: q = 0, so that q.k - lse = -lse
+    field = torch.zeros(H, H, e + 1, dtype=torch.float64)
+    field[:, :, e] = -np.log(n_keys)
+    field[:, 32:, e] -= 20.0
+    blocks = torch.stack([field.reshape(-1, e + 1)] * 4, dim=1)  # constant 2 x 2 blocks
+    prob = RefineProblem(
+        y=torch.zeros(3, 3, dtype=torch.float64), centroid=torch.from_numpy(centroid),
+        keys=torch.ones(3, e + 1, dtype=torch.float64), image=blocks, K=K, h=H, w=H,
+        scale=30.0, outlier=0.1, n_keys=n_keys,
+    )  # fmt: skip
+    term = SilhouetteTerm(X - centroid, n2, _disk_logits(15.0), 1.0, n, index=np.arange(n))
+    kept = _trusted(term, prob, keys)
+    assert kept is not None
+    left = np.flatnonzero(n2[:, 0] < -0.2)
+    right = np.flatnonzero(n2[:, 0] > 0.2)
+    assert set(left) <= set(kept.index.tolist())
+    assert not set(right) & set(kept.index.tolist())
+    np.testing.assert_array_equal(kept.y, term.y[kept.index])
+    assert kept.n_points == n
