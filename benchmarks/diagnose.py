@@ -1,7 +1,7 @@
 """Why the estimator misses on a benchmark condition: search failure or objective failure.
 
 Run: ``python -m benchmarks.diagnose --condition soft [--crops 30] [--seed 2]
-[--set FIELD=VALUE]``.
+[--set FIELD=VALUE] [--from-truth]``.
 
 The crops are those of ``benchmarks.estimator`` for the same condition and seed. Each crop is
 estimated with the configuration; then the ground-truth pose and the estimate are both refined
@@ -16,6 +16,10 @@ with the estimator's refinement objective (the same points, iterations and robus
 - ``objective``: neither: the refined truth leaves the 0.1 d ball or ends with a lower
   likelihood than the refined estimate, which stays out: this objective does not single out
   the truth on this crop, so no search can fix it.
+
+With ``--from-truth`` it measures the objective's own bias instead: every crop's ground truth
+refined with the estimator's objective, the depth error of the result (``dz / d``, positive =
+too far) and its MSSD; the JSON then gives their mean and median over the crops.
 
 Per failing crop it also prints the depth error (``dz / d``, positive = too far), the rotation
 of the symmetry axis for symmetric objects, and the ranks of the hypotheses within 0.2 d.
@@ -64,6 +68,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a field of the default configuration (repeatable)")
+    p.add_argument("--from-truth", action="store_true",
+                   help="refine every crop's ground truth and report the objective's bias")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     overrides = {}
@@ -83,6 +89,8 @@ def main(argv: list[str] | None = None) -> dict:
     est = PoseEstimator(cfg)
     d = scene.obj.diameter
     err = lambda pose, gt: mssd(pose, gt, scene.verts, syms) / d  # noqa: E731
+    if args.from_truth:
+        return _from_truth(args, cfg, crops, scene, err, overrides)
     counts = {"ok": 0, "search": 0, "objective": 0, "no_pose": 0}
     for i, c in enumerate(crops):
         r = est.estimate(c.obs, scene.surface, torch.Generator().manual_seed(args.seed + i))
@@ -114,6 +122,26 @@ def main(argv: list[str] | None = None) -> dict:
     out = {
         "condition": args.condition, "crops": args.crops, "seed": args.seed,
         "overrides": overrides, **counts, "recall": counts["ok"] / max(args.crops, 1),
+    }  # fmt: skip
+    print(json.dumps(out))
+    return out
+
+
+def _from_truth(args, cfg, crops, scene, err, overrides) -> dict:
+    """Refine each crop's ground truth; print and return the depth bias and MSSD."""
+    d = scene.obj.diameter
+    dz, e = [], []
+    for i, c in enumerate(crops):
+        ref, ll = _refine(cfg, c, scene.surface, c.pose)
+        dz.append((ref.t_cam_obj[2] - c.pose.t_cam_obj[2]) / d)
+        e.append(err(ref, c.pose))
+        print(f"{i:3d} truth refined: dz {dz[-1]:+.4f} d, MSSD {e[-1]:.4f} d, ll {ll:.4f}")
+    out = {
+        "condition": args.condition, "crops": args.crops, "seed": args.seed,
+        "overrides": overrides, "from_truth": True,
+        "mean_dz_d": float(np.mean(dz)), "median_dz_d": float(np.median(dz)),
+        "median_mssd_d": float(np.median(e)), "max_mssd_d": float(np.max(e)),
+        "beyond_0.1_d": int(np.sum(np.asarray(e) >= 0.1)),
     }  # fmt: skip
     print(json.dumps(out))
     return out

@@ -34,3 +34,11 @@ def test_diagnosis_counts_every_crop(capsys):
     assert last["condition"] == "small_40px"
     assert sum(last[k] for k in ("ok", "search", "objective", "no_pose")) == 2 == out["crops"]
     assert last["recall"] == last["ok"] / 2
+
+
+def test_bias_from_the_truth(capsys):
+    out = diagnose.main(["--condition", "sharp", "--crops", "2", "--samples", "3000",
+                         "--from-truth"])  # fmt: skip
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["from_truth"] and last["crops"] == 2 == out["crops"]
+    assert abs(last["mean_dz_d"]) < 0.5 and 0.0 <= last["median_mssd_d"] <= last["max_mssd_d"]
