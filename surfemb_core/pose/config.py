@@ -71,8 +71,9 @@ class EstimatorConfig:
             and 30 before that: see ``refine_explore_iter``). At 100 the polish stopped at its
             limit in 11 of 30 crops of the symmetric can: the depth direction is flat (a 0.1 d
             depth error moves the silhouette by only one or two pixels). Measured: on 30
-            crops (seed 2) the can 0.93 -> 0.97, every other condition of seeds 0, 1 and 2
-            equal; the seed-1 can's median MSPD 1.09 -> 1.04 px; about 0.02 s more per crop.
+            crops (seed 2) the can 0.93 -> 0.97, and 0.80 -> 0.90 on seed 0; the other
+            conditions equal (every one on seeds 0 and 1, seven on 30 crops of seed 2); the
+            seed-1 can's median MSPD 1.09 -> 1.04 px; about 0.02 s more per crop.
             SciPy's own BFGS limit, which the authors' code kept, is 1,200 for six
             parameters.
         refine_norm_keys: keys (evenly spread subset) used to estimate the per-pixel softmax
