@@ -30,7 +30,11 @@ def check_K(K: np.ndarray, name: str = "K") -> np.ndarray:
         raise IntrinsicsError(f"{name} must have shape (3, 3), got {K.shape}")
     if not np.all(np.isfinite(K)):
         raise IntrinsicsError(f"{name} has non-finite entries: {K.tolist()}")
-    if abs(np.linalg.det(K)) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
+    with np.errstate(over="ignore", invalid="ignore"):
+        det = float(np.linalg.det(K))
+    if not np.isfinite(det):
+        raise IntrinsicsError(f"{name} has entries too large for a pinhole matrix: {K.tolist()}")
+    if abs(det) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise IntrinsicsError(f"{name} is not an invertible pinhole matrix: {K.tolist()}")
     return K
 

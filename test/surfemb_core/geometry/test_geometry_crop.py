@@ -174,5 +174,7 @@ def test_degenerate_box_and_bad_K():
         training_crop(one, K, np.random.default_rng(0))
     with pytest.raises(IntrinsicsError):
         inference_crop((0, 0, 10, 10), np.zeros((3, 3)))
+    with pytest.raises(IntrinsicsError, match="too large"):  # the determinant overflows
+        inference_crop((0, 0, 10, 10), np.diag([1e200, 1e200, 1.0]))
     with pytest.raises(ShapeError):
         CropTransform(M=np.ones((3, 3)), K_crop=np.eye(3), res=10)

@@ -155,5 +155,6 @@ def test_bf16_autocast_on_cpu_gives_a_finite_close_loss():
     batch = _random_batch()
     ref = batch_loss(model, batch, 0.0, None)
     bf = batch_loss(model, batch, 0.0, None, amp=True, amp_dtype=torch.bfloat16)
-    assert math.isfinite(float(bf.total))
-    assert abs(float(bf.total) - float(ref.total)) < 0.05 * float(ref.total)
+    assert math.isfinite(float(bf.total.detach()))
+    bt, rt = float(bf.total.detach()), float(ref.total.detach())
+    assert abs(bt - rt) < 0.05 * rt
