@@ -114,6 +114,22 @@ class EstimatorConfig:
             them onto it (from the true pose it refines 1.6 % of the diameter too near, where
             the correspondences alone are within 0.5 %). About 0.08 s more per crop. Off
             because of the can.
+        refine_half_pixel_outline: the refinement image has nodes at every half pixel, and
+            where a node lies between object and background pixels of the mask (probability
+            >= 0.5) it takes the object pixels' values, so the background begins half a pixel
+            out, at the mean position of the true outline (``refine.half_pixel_field``).
+            False: nodes at pixel centres only (the authors' bilinear sampling). On since the
+            second 2026-12-24 session. Why: there a surface point on the outline reads a mix
+            with the background query, and a farther pose raises its likelihood. From the
+            true pose the refinement went +0.024 d too far on the 150 px mug and +0.076 d at
+            36 px; with the half-pixel outline +0.004 d and +0.016 d. On the benchmark
+            (seeds 0 and 1 with 10 crops, 2 and 3 with 30): 24 more crops of 950 within 0.1
+            d (the 36 px object 0.63 -> 0.87 and 0.60 -> 0.83 on 30 crops), lower median
+            MSPD on nearly every condition (truncated 1.10 -> 0.74 px, the real occluder 1.18
+            -> 0.89 px on seed 3), but the symmetric can lost 3 of 30 crops on seed 2 and its
+            MSPD rose (0.87 -> 1.24 px there): with keys constant round its axis, its width
+            is held by the pull the outline exerts. About 0.05 s more per crop; the image
+            takes four times the memory (about 42 MB for a 224 px crop).
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
@@ -212,6 +228,7 @@ class EstimatorConfig:
     refine_outlier: float = 0.1
     refine_min_cos: float = 0.0
     refine_silhouette: float = 0.0
+    refine_half_pixel_outline: bool = True
     depth_adjust: bool = True
     depth_keep: float = 0.8
     depth_iterations: int = 2
@@ -333,7 +350,7 @@ class EstimatorConfig:
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
             refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, refine_min_cos=0.0,
-            refine_silhouette=0.0, stop_support=0,
+            refine_silhouette=0.0, refine_half_pixel_outline=False, stop_support=0,
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

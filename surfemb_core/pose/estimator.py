@@ -954,6 +954,7 @@ class PoseEstimator:
         image = refinement_image(
             queries, pc.keys, box, cfg.refine_norm_keys, cfg.refine_norm_stride,
             cfg.chunk_pixels, cfg.chunk_keys,
+            outline_mask=pc.mask > 0 if cfg.refine_half_pixel_outline else None,
         )  # fmt: skip
 
         def run(R, t, n_points, max_iter, hess=None, info=None):
@@ -964,6 +965,7 @@ class PoseEstimator:
                 hess_inv0=hess, info=info, outlier=cfg.refine_outlier,
                 min_cos=cfg.refine_min_cos, mask_logits=pc.mask,
                 silhouette=cfg.refine_silhouette,
+                half_pixel_outline=cfg.refine_half_pixel_outline,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None

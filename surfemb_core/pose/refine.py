@@ -75,8 +75,9 @@ class RefineProblem:
         keys: (n, E + 1) float ``[k, 1]`` of the visible points.
         image: (H * W, 4, E + 1) float ``[q, -lse]`` of each pixel's 2 x 2 block (x, x+1,
             y, y+1 in the order 00, 10, 01, 11).
-        K: (3, 3) float64 crop intrinsics.
-        h, w: crop size.
+        K: (3, 3) float64 intrinsics of the image's nodes: the crop's, or ``diag(2, 2, 1)``
+            times them when the image has half-pixel nodes (:func:`half_pixel_field`).
+        h, w: the image's node grid (the crop size, or ``2 H - 1`` by ``2 W - 1``).
         scale: rotation parameter scale (object radius, mm).
         outlier: robust objective: each point's likelihood is the mixture
             ``(1 - outlier) p(c | q) + outlier / n_keys`` (0: the plain mean log-likelihood).
@@ -396,6 +397,7 @@ def refinement_image(
     norm_stride: int,
     chunk_pixels: int,
     chunk_keys: int,
+    outline_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The per-pixel data of the refinement objective: ``[q, -lse]`` of each 2 x 2 block.
 
@@ -407,18 +409,77 @@ def refinement_image(
         box: (x0, y0, x1, y1) inclusive pixel box where the denominators are computed
             (see :func:`denominator_image`).
         n_norm_keys, norm_stride, chunk_pixels, chunk_keys: see ``EstimatorConfig``.
+        outline_mask: optional (H, W) bool object mask (mask probability >= 0.5): the image
+            then has nodes at every half pixel, with the object's outline half a pixel out
+            (:func:`half_pixel_field`, ``EstimatorConfig.refine_half_pixel_outline``).
 
     Returns:
-        (H * W, 4, E + 1) float, blocks in the order 00, 10, 01, 11 (x, x+1, y, y+1).
+        (N, 4, E + 1) float, blocks in the order 00, 10, 01, 11 (x, x+1, y, y+1): N = H * W
+        nodes at the pixel centres, or (2H - 1) * (2W - 1) at every half pixel with
+        ``outline_mask`` (:func:`image_scale` tells which).
     """
     h, w, _ = queries.shape
     lse = denominator_image(queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys)
     img = torch.cat([queries, -lse[..., None]], dim=-1)  # (H, W, E + 1)
+    if outline_mask is not None:
+        img = half_pixel_field(img, outline_mask)
+        h, w = img.shape[0], img.shape[1]
     img = torch.nn.functional.pad(img.permute(2, 0, 1), (0, 1, 0, 1), mode="replicate")
     img = img.permute(1, 2, 0)
     return torch.stack([img[:-1, :-1], img[:-1, 1:], img[1:, :-1], img[1:, 1:]], dim=2).reshape(
         h * w, 4, -1
     )
+
+
+def half_pixel_field(field: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The refinement field on nodes at every half pixel, its outline half a pixel out.
+
+    Every node between pixel centres is the bilinear mean of its two or four pixels, except
+    where those pixels are both object and background (``mask``): there it is the mean of the
+    object pixels alone. Why: a pixel is "object" when its centre is covered, so the object's
+    true outline lies anywhere in the pixel beyond the last object pixel, half a pixel out on
+    average. With nodes at pixel centres only, a surface point there reads a mix with the
+    background query and is pulled inwards, and the refined pose comes out too far (measured
+    from the true pose: +0.024 d for a 150 px mug, +0.076 d at 36 px). With this field the
+    background begins at the mean position of the outline: +0.004 d and +0.016 d. The field is
+    otherwise the same bilinear function, so interior points see no change.
+
+    Args:
+        field: (H, W, C) per-pixel values (``[q, -lse]``).
+        mask: (H, W) bool object mask.
+
+    Returns:
+        (2H - 1, 2W - 1, C): node (2i, 2j) is pixel (i, j); intrinsics map onto it by
+        ``diag(2, 2, 1) @ K``.
+    """
+    h, w, _ = field.shape
+    m = mask.to(device=field.device, dtype=field.dtype)
+
+    def nodes(a: torch.Tensor) -> torch.Tensor:  # (h, w, ...) -> (2h - 1, 2w - 1, ...)
+        out = a.new_zeros((2 * h - 1, 2 * w - 1) + tuple(a.shape[2:]))
+        out[0::2, 0::2] = a
+        out[1::2, 0::2] = 0.5 * (a[:-1] + a[1:])
+        out[0::2, 1::2] = 0.5 * (a[:, :-1] + a[:, 1:])
+        out[1::2, 1::2] = 0.25 * (a[:-1, :-1] + a[1:, :-1] + a[:-1, 1:] + a[1:, 1:])
+        return out
+
+    out = nodes(field)
+    share = nodes(m)  # the object pixels' share of each node
+    mixed = (share > 0) & (share < 1)
+    if bool(mixed.any()):
+        obj = nodes(field * m[..., None])
+        out[mixed] = obj[mixed] / share[mixed][:, None]
+    return out
+
+
+def image_scale(image: torch.Tensor, h: int, w: int) -> int:
+    """Nodes per pixel of a :func:`refinement_image` of an (h, w) crop: 1 or 2."""
+    n = int(image.shape[0])
+    if n == h * w:
+        return 1
+    if n == (2 * h - 1) * (2 * w - 1):
+        return 2
+    raise ValueError(f"refinement image of {n} nodes does not fit a {h} x {w} crop")
 
 
 def _frontal(
@@ -476,16 +537,18 @@ def _trusted(term: SilhouetteTerm, prob: RefineProblem, keys: torch.Tensor):
     return term.subset(f > -math.log(prob.n_keys) + CONTOUR_MIN_LL_OVER_UNIFORM)
 
 
-def _with_silhouette(prob: RefineProblem, term: SilhouetteTerm):
+def _with_silhouette(prob: RefineProblem, term: SilhouetteTerm, K: np.ndarray | None = None):
     """``prob.objective`` (negative mean log-likelihood) minus the silhouette term, with its
-    gradient, in the same six parameters."""
+    gradient, in the same six parameters. ``K``: the crop intrinsics of the term's mask
+    (default ``prob.K``; they differ when the refinement image has half-pixel nodes)."""
     centroid = prob.centroid.double().cpu().numpy()
+    K = prob.K if K is None else np.asarray(K, dtype=np.float64)
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         value, grad = prob.objective(theta)
         R = rodrigues(theta[:3] / prob.scale)
         a = term.y @ R.T
-        f, gX = term.sums(a + (centroid + theta[3:]), prob.K)
+        f, gX = term.sums(a + (centroid + theta[3:]), K)
         Mx = a.T @ gX
         g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
         g_w = left_jacobian(theta[:3] / prob.scale).T @ g_w / prob.scale
@@ -521,6 +584,7 @@ def refine_pose(
     min_cos: float = 0.0,
     mask_logits: torch.Tensor | None = None,
     silhouette: float = 0.0,
+    half_pixel_outline: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -536,7 +600,8 @@ def refine_pose(
         precondition: seed BFGS's inverse Hessian with the inverse empirical Fisher (measured:
             no fewer iterations on oracle crops, so off by default).
         image: optional precomputed :func:`refinement_image` (shared by the refinements of a
-            crop); by default it is computed around the visible points' projections.
+            crop; nodes at pixel centres or at half pixels); by default it is computed around
+            the visible points' projections.
         valid: optional (H, W) bool; points projecting where it is False are left out.
         hess_inv0: optional (6, 6) initial inverse Hessian for BFGS (for example the final
             one of a previous refinement of the same crop from nearby: the objective is a
@@ -553,6 +618,8 @@ def refine_pose(
             ``EstimatorConfig.refine_silhouette``); 0 or no ``mask_logits``: none. BFGS
             maximises the correspondence log-likelihood plus this term; the returned
             log-likelihoods are the correspondence part alone.
+        half_pixel_outline: when ``image`` is None, compute it with half-pixel nodes and the
+            outline of ``mask_logits > 0`` (``EstimatorConfig.refine_half_pixel_outline``).
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_explore_rounds``).
@@ -581,9 +648,13 @@ def refine_pose(
     vis, p, cam, px, py = vis[order], p[order], cam[order], px[order], py[order]
     if image is None:
         box = projection_box(px, py, h, w)
+        outline = None
+        if half_pixel_outline and mask_logits is not None:
+            outline = mask_logits.to(queries.device) > 0
         image = refinement_image(
-            queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys
+            queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys, outline
         )
+    sc = image_scale(image, h, w)  # the image's nodes per pixel
     centroid = cam.mean(dim=0)
     kv = keys[vis]
     prob = RefineProblem(
@@ -591,9 +662,9 @@ def refine_pose(
         centroid=centroid,
         keys=torch.cat([kv, kv.new_ones(kv.shape[0], 1)], dim=1),
         image=image,
-        K=np.asarray(K, dtype=np.float64),
-        h=h,
-        w=w,
+        K=np.diag([float(sc), float(sc), 1.0]) @ np.asarray(K, dtype=np.float64),
+        h=sc * (h - 1) + 1,
+        w=sc * (w - 1) + 1,
         scale=0.5 * diameter,
         outlier=float(outlier),
         n_keys=int(keys.shape[0]),
@@ -608,7 +679,7 @@ def refine_pose(
         )  # fmt: skip
         if term is not None:
             term = _trusted(term, prob, keys[vis_all])
-    objective = prob.objective if term is None else _with_silhouette(prob, term)
+    objective = prob.objective if term is None else _with_silhouette(prob, term, K)
     theta0 = np.zeros(6)
     f0, _ = prob.objective(theta0)
     g0 = f0 if term is None else objective(theta0)[0]

@@ -577,3 +577,25 @@ def test_refine_min_cos_keeps_exactly_the_frontal_points():
         got = _frontal(vis, R, t, pts, nrm, min_cos).tolist()
         assert got == want and 0 < len(got) < len(vis)
     assert _frontal(vis, R, t, pts, nrm, 0.97).tolist() == vis.tolist()  # 3 to 1/4 left
+
+
+def test_half_pixel_outline_removes_the_depth_bias_from_the_truth(mug):
+    """Refined from the true pose, the plain objective ends too far (its outline points read
+    background queries); with the half-pixel outline the mean depth error is near zero."""
+    from surfemb_core.pose.refine import refine_pose
+
+    rng = np.random.default_rng(4)
+    T = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    S = mug.surface
+    dz = {False: [], True: []}
+    for _ in range(6):
+        c = mug.crop(rng, band=0.0, noise=0.05)
+        for half in dz:
+            out = refine_pose(
+                c.pose.R_cam_obj.copy(), c.pose.t_cam_obj.copy(), T(c.obs.queries), T(S.points),
+                T(S.normals), T(S.keys), c.obs.K_crop, S.diameter, 100, 4096, 2, 15_000, 1e-4,
+                64, 4096, outlier=0.1, mask_logits=T(c.obs.mask_logits), half_pixel_outline=half,
+            )  # fmt: skip
+            dz[half].append((out[1][2] - c.pose.t_cam_obj[2]) / S.diameter)
+    assert np.mean(dz[False]) > 0.01
+    assert abs(np.mean(dz[True])) < 0.5 * np.mean(dz[False])

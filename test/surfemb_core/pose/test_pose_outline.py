@@ -1,0 +1,63 @@
+"""The refinement image's half-pixel outline (``refine.half_pixel_field``): the nodes against
+a direct construction, and the depth bias it removes, from the true pose."""
+
+import numpy as np
+import pytest
+import torch
+
+from surfemb_core.pose.refine import half_pixel_field, image_scale, refinement_image
+
+
+def _reference(field: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Node (a, b) at pixel (a / 2, b / 2): the mean of the pixels it lies between, of the
+    object pixels alone where those are mixed."""
+    h, w, c = field.shape
+    out = np.zeros((2 * h - 1, 2 * w - 1, c))
+    for a in range(2 * h - 1):
+        for b in range(2 * w - 1):
+            ys = {a // 2, (a + 1) // 2}
+            xs = {b // 2, (b + 1) // 2}
+            px = [(y, x) for y in ys for x in xs]
+            obj = [p for p in px if mask[p]]
+            use = obj if 0 < len(obj) < len(px) else px
+            out[a, b] = np.mean([field[p] for p in use], axis=0)
+    return out
+
+
+def test_half_pixel_field_matches_a_direct_construction():
+    rng = np.random.default_rng(0)
+    field = rng.normal(size=(7, 9, 3))
+    mask = np.zeros((7, 9), dtype=bool)
+    mask[2:6, 1:5] = True
+    mask[3, 6] = True  # a lone object pixel
+    got = half_pixel_field(torch.from_numpy(field), torch.from_numpy(mask)).numpy()
+    np.testing.assert_allclose(got, _reference(field, mask), atol=1e-12)
+    # the pixel centres keep their values; away from the outline it is the bilinear field
+    np.testing.assert_array_equal(got[0::2, 0::2], field)
+    plain = half_pixel_field(torch.from_numpy(field), torch.ones(7, 9, dtype=torch.bool))
+    np.testing.assert_allclose(got[:3, 12:], plain.numpy()[:3, 12:])
+
+
+def test_outline_moves_half_a_pixel_out():
+    """1-D profile across an outline (object pixels 0..3, background 4..): sampled bilinearly,
+    the plain field starts to fall at the last object pixel, the half-pixel one at 3.5."""
+    v = np.array([5.0, 5.0, 5.0, 5.0, -5.0, -5.0])[None, :, None]
+    mask = v[..., 0] > 0
+    f = half_pixel_field(torch.from_numpy(v), torch.from_numpy(mask)).numpy()[0, :, 0]
+    x = np.array([3.0, 3.25, 3.5, 3.75, 4.0])
+    half = np.interp(2 * x, np.arange(f.size), f)
+    plain = np.interp(x, np.arange(v.shape[1]), v[0, :, 0])
+    np.testing.assert_allclose(half, [5.0, 5.0, 5.0, 0.0, -5.0])
+    np.testing.assert_allclose(plain, [5.0, 2.5, 0.0, -2.5, -5.0])
+
+
+def test_image_scale_is_read_from_the_node_count():
+    q = torch.randn(6, 8, 4)
+    keys = torch.nn.functional.normalize(torch.randn(50, 4), dim=1)
+    args = (q, keys, (0, 0, 7, 5), 50, 2, 64, 4096)
+    assert image_scale(refinement_image(*args), 6, 8) == 1
+    mask = torch.zeros(6, 8, dtype=torch.bool)
+    mask[1:5, 2:6] = True
+    assert image_scale(refinement_image(*args, outline_mask=mask), 6, 8) == 2
+    with pytest.raises(ValueError, match="does not fit"):
+        image_scale(torch.zeros(10, 4, 5), 6, 8)
