@@ -121,8 +121,9 @@ class EstimatorConfig:
             False: nodes at pixel centres only (the authors' bilinear sampling). On since the
             second 2026-12-24 session. Why: there a surface point on the outline reads a mix
             with the background query, and a farther pose raises its likelihood. From the
-            true pose the refinement went +0.024 d too far on the 150 px mug and +0.076 d at
-            36 px; with the half-pixel outline +0.004 d and +0.016 d. On the benchmark
+            true pose the refinement went +0.024 d too far on the 150 px mug and +0.069 d at
+            36 px; with the half-pixel outline +0.003 d and +0.011 d (``python -m
+            benchmarks.diagnose --from-truth``, 30 crops of seed 2). On the benchmark
             (seeds 0 and 1 with 10 crops, 2 and 3 with 30): 24 more crops of 950 within 0.1
             d (the 36 px object 0.63 -> 0.87 and 0.60 -> 0.83 on 30 crops), lower median
             MSPD on nearly every condition (truncated 1.10 -> 0.74 px, the real occluder 1.18

@@ -2,11 +2,12 @@
 
 Objective (SPEC section 4): the mean over the surface points visible at the initial pose of
 ``log p(c | q(pi(c))) = q(pi(c)) . k_c - lse(pi(c))``, with the query image and the softmax
-denominator image sampled bilinearly at the projections ``pi(c)``. The pose is parametrised as a
-rotation ``omega`` (axis-angle, scaled by the object radius so that all six parameters are in mm)
-about the visible points' centroid and a translation offset. The gradient is analytic (bilinear
-interpolation x pinhole projection x SO(3) left Jacobian), so each BFGS step costs a few gathers;
-``scipy.optimize.minimize(method="BFGS")`` drives it.
+denominator image sampled bilinearly at the projections ``pi(c)`` (by default on nodes at every
+half pixel, with the object's outline moved half a pixel out: :func:`half_pixel_field`). The
+pose is parametrised as a rotation ``omega`` (axis-angle, scaled by the object radius so that
+all six parameters are in mm) about the visible points' centroid and a translation offset. The
+gradient is analytic (bilinear interpolation x pinhole projection x SO(3) left Jacobian), so
+each BFGS step costs a few gathers; ``scipy.optimize.minimize(method="BFGS")`` drives it.
 """
 
 from __future__ import annotations
@@ -440,8 +441,8 @@ def half_pixel_field(field: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     true outline lies anywhere in the pixel beyond the last object pixel, half a pixel out on
     average. With nodes at pixel centres only, a surface point there reads a mix with the
     background query and is pulled inwards, and the refined pose comes out too far (measured
-    from the true pose: +0.024 d for a 150 px mug, +0.076 d at 36 px). With this field the
-    background begins at the mean position of the outline: +0.004 d and +0.016 d. The field is
+    from the true pose: +0.024 d for a 150 px mug, +0.069 d at 36 px). With this field the
+    background begins at the mean position of the outline: +0.003 d and +0.011 d. The field is
     otherwise the same bilinear function, so interior points see no change.
 
     Args:
