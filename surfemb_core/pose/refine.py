@@ -85,6 +85,8 @@ class RefineProblem:
             Points whose correspondence is worse than uniform (occluders, confident noise)
             then stop pulling the pose.
         n_keys: |S| of that uniform component.
+        nodes_per_pixel: image nodes per crop pixel along each axis (2 with half-pixel nodes,
+            :func:`half_pixel_field`): ``K`` divided by it is the crop's.
     """
 
     y: torch.Tensor
@@ -97,6 +99,7 @@ class RefineProblem:
     scale: float
     outlier: float = 0.0
     n_keys: int = 1
+    nodes_per_pixel: int = 1
 
     def __post_init__(self) -> None:
         # On the CPU the objective runs on NumPy views of the same memory (the compiled loop
@@ -669,6 +672,7 @@ def refine_pose(
         scale=0.5 * diameter,
         outlier=float(outlier),
         n_keys=int(keys.shape[0]),
+        nodes_per_pixel=sc,
     )
     term = None
     if silhouette > 0 and mask_logits is not None:

@@ -123,8 +123,9 @@ from surfemb_core.geometry.pose import Pose
 from surfemb_core.pose.config import EstimatorConfig
 from surfemb_core.pose.refine import (
     RefineProblem,
-    denominator_image,
+    image_scale,
     projection_box,
+    refinement_image,
     visible_points,
 )
 from surfemb_core.pose.types import CropObservation, ObjectSurface, PoseEstimate
@@ -412,7 +413,8 @@ def build_likelihood(
     """The refinement objective of :mod:`surfemb_core.pose.refine`, set up at ``pose``.
 
     The same construction as ``refine_pose`` (visible samples at the pose, their keys, the
-    bilinear query and denominator images), so that ``theta = 0`` is ``pose``.
+    bilinear query and denominator images, on half-pixel nodes with the mask's outline when
+    ``config.refine_half_pixel_outline``), so that ``theta = 0`` is ``pose``.
 
     Args:
         obs: the crop (full-resolution queries, ``K_crop``).
@@ -446,25 +448,26 @@ def build_likelihood(
     py = K[1, 1] * cam[:, 1] / z + K[1, 2]
     n_eff = int(torch.unique(px.round().long() * (h + w + 1) + py.round().long()).numel())
     box = projection_box(px, py, h, w)
-    lse = denominator_image(
+    outline = None
+    if cfg.refine_half_pixel_outline:
+        outline = torch.as_tensor(_as_np(obs.mask_logits, np.float32)) > 0
+    image = refinement_image(
         queries, keys, box, cfg.refine_norm_keys, cfg.refine_norm_stride, cfg.chunk_pixels,
-        cfg.chunk_keys,
+        cfg.chunk_keys, outline,
     )  # fmt: skip
-    img = torch.cat([queries, -lse[..., None]], dim=-1)  # (H, W, E + 1)
-    img = torch.nn.functional.pad(img.permute(2, 0, 1), (0, 1, 0, 1), mode="replicate")
-    img = img.permute(1, 2, 0)
-    image = torch.stack([img[:-1, :-1], img[:-1, 1:], img[1:, :-1], img[1:, 1:]], dim=2)
+    sc = image_scale(image, h, w)
     centroid = cam.mean(dim=0)
     kv = keys[vis]
     prob = RefineProblem(
         y=cam - centroid,
         centroid=centroid,
         keys=torch.cat([kv, kv.new_ones(kv.shape[0], 1)], dim=1),
-        image=image.reshape(h * w, 4, -1),
-        K=K,
-        h=h,
-        w=w,
+        image=image,
+        K=np.diag([float(sc), float(sc), 1.0]) @ K,
+        h=sc * (h - 1) + 1,
+        w=sc * (w - 1) + 1,
         scale=0.5 * surface.diameter,
+        nodes_per_pixel=sc,
     )
     return prob, n_eff
 
@@ -480,7 +483,7 @@ def image_motion_metric(prob: RefineProblem) -> np.ndarray:
     """
     a = prob.y.double().cpu().numpy()  # rotated offsets from the centroid at theta = 0
     X = a + prob.centroid.double().cpu().numpy()
-    K = prob.K
+    K = np.diag([1.0 / prob.nodes_per_pixel, 1.0 / prob.nodes_per_pixel, 1.0]) @ prob.K  # crop's
     Z = np.maximum(X[:, 2], 1e-6)
     zero = np.zeros_like(Z)
     gx = np.stack([K[0, 0] / Z, K[0, 1] / Z, -(K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / Z**2], 1)
