@@ -74,8 +74,8 @@ class RefineProblem:
         y: (n, 3) float64 visible points in the initial camera frame minus their centroid, mm.
         centroid: (3,) float64 centroid of the visible points, initial camera frame, mm.
         keys: (n, E + 1) float ``[k, 1]`` of the visible points.
-        image: (H * W, 4, E + 1) float ``[q, -lse]`` of each pixel's 2 x 2 block (x, x+1,
-            y, y+1 in the order 00, 10, 01, 11).
+        image: (h * w, 4, E + 1) float ``[q, -lse]`` of each node's 2 x 2 block (x, x+1,
+            y, y+1 in the order 00, 10, 01, 11) on the node grid below.
         K: (3, 3) float64 intrinsics of the image's nodes: the crop's, or ``diag(2, 2, 1)``
             times them when the image has half-pixel nodes (:func:`half_pixel_field`).
         h, w: the image's node grid (the crop size, or ``2 H - 1`` by ``2 W - 1``).
