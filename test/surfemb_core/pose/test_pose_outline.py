@@ -61,3 +61,15 @@ def test_image_scale_is_read_from_the_node_count():
     assert image_scale(refinement_image(*args, outline_mask=mask), 6, 8) == 2
     with pytest.raises(ValueError, match="does not fit"):
         image_scale(torch.zeros(10, 4, 5), 6, 8)
+
+
+def test_blocks_hold_each_node_and_its_right_and_lower_neighbours():
+    """``refine._blocks`` against a pad-and-stack construction (the last row and column
+    replicated), bit for bit."""
+    from surfemb_core.pose.refine import _blocks
+
+    img = torch.randn(5, 7, 3)
+    x = torch.nn.functional.pad(img.permute(2, 0, 1), (0, 1, 0, 1), mode="replicate")
+    x = x.permute(1, 2, 0)
+    ref = torch.stack([x[:-1, :-1], x[:-1, 1:], x[1:, :-1], x[1:, 1:]], dim=2).reshape(35, 4, 3)
+    assert torch.equal(_blocks(img), ref)
