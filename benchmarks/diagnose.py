@@ -34,7 +34,7 @@ import json
 import numpy as np
 import torch
 
-from benchmarks.estimator import CONDITIONS, _Object, _objects
+from benchmarks.estimator import CONDITIONS, SYMMETRY_STEP_DEG, _Object, _objects
 from surfemb_core.eval.metrics import mssd
 from surfemb_core.geometry.pose import Pose
 from surfemb_core.pose import EstimatorConfig, PoseEstimator
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> dict:
     spec = CONDITIONS[args.condition]
     scene = _Object(_objects()[spec["obj"]], spec.get("samples", "poisson"),
                     spec.get("keys", "fourier"), args.samples, Renderer(), args.seed)  # fmt: skip
-    syms = scene.obj.symmetries.transforms(2.0) if spec.get("symmetric") else None
+    syms = scene.obj.symmetries.transforms(SYMMETRY_STEP_DEG) if spec.get("symmetric") else None
     rng = np.random.default_rng(args.seed + 1000 * list(CONDITIONS).index(args.condition))
     crops = [scene.crop(rng, **spec["crop"]) for _ in range(args.crops)]
     est = PoseEstimator(cfg)

@@ -16,6 +16,11 @@ strong-noise occluded queries, a rotationally symmetric can (recall up to symmet
 strong-noise band, but the mask is that of the visible part, with edges blurred by 1.5 px as a
 trained mask head's are).
 
+Per condition, whether the ground truth is identifiable to 0.1 d: the median image motion
+(MSPD) of a 0.1 d depth error along the viewing ray, ``depth_motion_px``, against
+``IDENTIFIABLE_MIN_PX`` (1 px; the 36 px object's is 0.4 px, every other condition's 1.2-1.9 px).
+The JSON also gives the lowest recall over the identifiable conditions and the highest median
+MSPD over the sharp ones, per configuration.
 Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best hypothesis
 (before refinement) and of the final pose, median wall and CPU seconds per crop. ``default`` is
 ``EstimatorConfig()``; ``authors`` the authors' configuration of the same method on the same
@@ -44,6 +49,7 @@ import torch
 
 import surfemb_core
 from surfemb_core.eval.metrics import mspd, mssd
+from surfemb_core.geometry.pose import Pose
 from surfemb_core.objects.model import load_bop_models
 from surfemb_core.objects.sampling import even_surface_samples, uniform_surface_samples
 from surfemb_core.pose import EstimatorConfig, PoseEstimator
@@ -59,7 +65,20 @@ from surfemb_core.pose.synthetic import (
 E = 12
 STRONG = 1.0 / np.sqrt(E)  # x query_scale: a band as strong as the signal
 
-# name: object, sample kind, key function, crop keywords, identifiable, sharp
+# A condition counts as identifiable to 0.1 d when a depth error of 0.1 d along the viewing ray
+# moves the object's image by at least this much (MSPD, px; median over its crops,
+# ``depth_motion_px``). Why: depth is what the failures miss, and its cue from RGB is the
+# object's image size. The mask outline is quantised to whole pixels (each side uniform over
+# one pixel), so below about a pixel of motion the 0.1 d ball is finer than what the crop
+# resolves: at 36 px a 0.1 d depth error moves the image by 0.4 px (0.26 px at the least).
+IDENTIFIABLE_MIN_PX = 1.0
+# step of the discretised continuous symmetry in the symmetric condition's MSSD and MSPD,
+# degrees. 2 before 2026-12-24 (third session): the nearest of its rotations could then be up
+# to 1 deg off, 0.6 px at the can's rim at these distances, which the median MSPD counted as
+# error (measured on 10 can crops of seed 0: 1.49 px at 2 deg, 1.38 px at 0.1 deg).
+SYMMETRY_STEP_DEG = 0.5
+# name: object, sample kind, key function, crop keywords, sharp (identifiability is measured:
+# ``IDENTIFIABLE_MIN_PX``)
 CONDITIONS: dict[str, dict] = {
     "sharp": dict(obj="mug", crop=dict(query_scale=20.0, noise=0.05, band=0.2)),
     "scale25_noisy": dict(obj="mug", crop=dict(query_scale=25.0, noise=0.15, band=0.0)),
@@ -165,6 +184,24 @@ class _Object:
 def _objects() -> dict:
     bop = load_bop_models(Path(surfemb_core.__file__).parent / "assets" / "objects")
     return {"mug": bop[1], "can": bop[3], "multipart": multipart_object(), "plate": plate_object()}
+
+
+def depth_motion_px(crops, verts: np.ndarray, diameter: float, syms=None) -> float:
+    """Median image motion of a 0.1 d depth error: MSPD (px) between each crop's true pose and
+    the same pose moved ``0.1 * diameter`` farther along its viewing ray.
+
+    Args:
+        crops: oracle crops (``.pose``, ``.obs.K_crop``).
+        verts: (V, 3) mesh vertices, object frame, mm.
+        diameter: object diameter, mm.
+        syms: optional (S, 4, 4) symmetry transforms (MSPD up to symmetry).
+    """
+    px = []
+    for c in crops:
+        t = np.asarray(c.pose.t_cam_obj, dtype=np.float64)
+        far = Pose(c.pose.R_cam_obj, t * (1.0 + 0.1 * diameter / np.linalg.norm(t)))
+        px.append(mspd(far, c.pose, c.obs.K_crop, verts, syms))
+    return float(np.median(px)) if px else float("nan")
 
 
 def _evaluate(est, crops, scene, syms, seed0: int, generator_device: str) -> list[dict]:
@@ -285,10 +322,15 @@ def main(argv: list[str] | None = None) -> dict:
             scenes[skey] = _Object(objects[skey[0]], skey[1], skey[2], args.samples, renderer,
                                    args.seed)  # fmt: skip
         scene = scenes[skey]
-        syms = scene.obj.symmetries.transforms(2.0) if spec.get("symmetric") else None
+        syms = (scene.obj.symmetries.transforms(SYMMETRY_STEP_DEG) if spec.get("symmetric")
+                else None)  # fmt: skip
         rng = np.random.default_rng(args.seed + 1000 * list(CONDITIONS).index(name))
         crops = [scene.crop(rng, **spec["crop"]) for _ in range(args.crops)]
-        res = {"identifiable": spec.get("identifiable", True), "sharp": spec.get("sharp", True)}
+        motion = depth_motion_px(crops, scene.verts, scene.obj.diameter, syms)
+        res = {
+            "identifiable": bool(motion >= IDENTIFIABLE_MIN_PX), "depth_motion_px": motion,
+            "sharp": spec.get("sharp", True),
+        }  # fmt: skip
         for cname, cfg in configs.items():
             est = PoseEstimator(cfg, device=device)
             rows = _evaluate(est, crops, scene, syms, args.seed, "cpu")
@@ -296,7 +338,7 @@ def main(argv: list[str] | None = None) -> dict:
             res[cname] = _summary(rows)
         res["load_average"] = os.getloadavg()[0]
         results[name] = res
-        line = f"{name:24s} load {res['load_average']:.2f}"
+        line = f"{name:24s} load {res['load_average']:.2f} | 0.1 d depth: {motion:.2f} px"
         for cname in configs:
             s = res[cname]
             line += (
@@ -345,8 +387,13 @@ def main(argv: list[str] | None = None) -> dict:
         out["inter_op"] = _inter_op(configs["default"], scene, crops, device)
         out["inter_op"]["load_average"] = os.getloadavg()[0]
         print("inter-op:", out["inter_op"])
+    out["not_identifiable"] = [n for n in names if not results[n]["identifiable"]]
     for cname in configs:
         out[f"recall_{cname}"] = {n: results[n][cname]["recall"] for n in names}
+        ident = [results[n][cname]["recall"] for n in names if results[n]["identifiable"]]
+        out[f"min_recall_identifiable_{cname}"] = min(ident) if ident else None
+        sharp = [results[n][cname]["median_mspd_px"] for n in names if results[n]["sharp"]]
+        out[f"max_median_mspd_sharp_px_{cname}"] = max(sharp) if sharp else None
     out["conditions"] = results
     print(json.dumps(out))
     return out
