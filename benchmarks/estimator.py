@@ -18,7 +18,7 @@ trained mask head's are).
 
 Per condition, whether the ground truth is identifiable to 0.1 d: the median image motion
 (MSPD) of a 0.1 d depth error along the viewing ray, ``depth_motion_px``, against
-``IDENTIFIABLE_MIN_PX`` (1 px; the 36 px object's is 0.4 px, every other condition's 1.2-1.9 px).
+``IDENTIFIABLE_MIN_PX`` (1 px; the 36 px object's is 0.3-0.4 px, every other condition's 1.2-2.1 px).
 The JSON also gives the lowest recall over the identifiable conditions and the highest median
 MSPD over the sharp ones, per configuration.
 Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best hypothesis
@@ -71,6 +71,8 @@ STRONG = 1.0 / np.sqrt(E)  # x query_scale: a band as strong as the signal
 # object's image size. The mask outline is quantised to whole pixels (each side uniform over
 # one pixel), so below about a pixel of motion the 0.1 d ball is finer than what the crop
 # resolves: at 36 px a 0.1 d depth error moves the image by 0.4 px (0.26 px at the least).
+# The threshold is a convention (a pixel), not a bound: averaging along a long outline can
+# resolve less than a pixel, and the small object is still benchmarked and reported.
 IDENTIFIABLE_MIN_PX = 1.0
 # step of the discretised continuous symmetry in the symmetric condition's MSSD and MSPD,
 # degrees. 2 before 2026-12-24 (third session): the nearest of its rotations could then be up
