@@ -18,9 +18,9 @@ trained mask head's are).
 
 Per condition, whether the ground truth is identifiable to 0.1 d: the median image motion
 (MSPD) of a 0.1 d depth error along the viewing ray, ``depth_motion_px``, against
-``IDENTIFIABLE_MIN_PX`` (1 px; the 36 px object's is 0.3-0.4 px, every other condition's 1.2-2.1 px).
-The JSON also gives the lowest recall over the identifiable conditions and the highest median
-MSPD over the sharp ones, per configuration.
+``IDENTIFIABLE_MIN_PX`` (1 px; the 36 px object's is 0.3-0.4 px, every other condition's
+1.2-2.1 px). The JSON also gives the lowest recall over the identifiable conditions and the
+highest median MSPD over the sharp ones, per configuration.
 Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best hypothesis
 (before refinement) and of the final pose, median wall and CPU seconds per crop. ``default`` is
 ``EstimatorConfig()``; ``authors`` the authors' configuration of the same method on the same
