@@ -105,4 +105,7 @@ def test_compiled_corr_scores_equal_torch(monkeypatch):
     ref = corr_scores(idx, keys, nbr)
     assert torch.isneginf(fast[3]) and torch.isneginf(ref[3])
     ok = torch.isfinite(ref)
+    # every other hypothesis has a finite score: the -inf neighbours beyond the border are
+    # pooled away by the maximum (without this, a comparison of no elements would pass)
+    assert int(ok.sum()) == 6 and bool(torch.isfinite(fast[ok]).all())
     assert torch.allclose(fast[ok], ref[ok], rtol=1e-5, atol=1e-5)
