@@ -22,8 +22,7 @@ from surfemb_core.geometry.pose import Pose
 from surfemb_core.geometry.rotations import rotation_angle
 from surfemb_core.objects.model import load_bop_models
 from surfemb_core.objects.sampling import even_surface_samples
-from surfemb_core.pose import EstimatorConfig, PoseEstimator
-from surfemb_core.pose import distributions, refine, scoring
+from surfemb_core.pose import EstimatorConfig, PoseEstimator, distributions, refine, scoring
 from surfemb_core.pose.estimator import crop_generators
 from surfemb_core.pose.synthetic import fourier_key_fn, make_oracle_crop, oracle_surface
 
