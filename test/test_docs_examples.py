@@ -121,3 +121,45 @@ def test_docstring_examples(module):
 
     result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def _doc_value(v) -> str:
+    """A default as the settings table of docs/python_api.md writes it."""
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "(" + ", ".join(_doc_value(x) for x in v) + ")"
+    if isinstance(v, float) and v.is_integer() and abs(v) >= 10:
+        return f"{int(v):,}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    return repr(v)
+
+
+def test_python_api_settings_table_matches_the_config():
+    """Every EstimatorConfig field is in the settings table of docs/python_api.md, with the
+    code's default (a changed default, or a new field, fails here until the table follows)."""
+    import dataclasses
+    import re
+
+    from surfemb_core.pose import EstimatorConfig
+
+    text = (ROOT / "docs" / "python_api.md").read_text()
+    table = text.split("## Settings (`EstimatorConfig`", 1)[1].split("\n## ", 1)[0]
+    documented = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 3 or not cells[0].startswith("`"):
+            continue
+        names = re.findall(r"`(\w+)`", cells[0])
+        values = [v.strip().strip("`") for v in cells[1].split(" / ")]
+        assert len(names) == len(values), line
+        documented.update(zip(names, values))
+    cfg = EstimatorConfig()
+    for f in dataclasses.fields(cfg):
+        assert f.name in documented, f"{f.name} is missing from the settings table"
+        want = _doc_value(getattr(cfg, f.name))
+        got = documented[f.name]
+        assert got == want, f"{f.name}: the table says {got}, the code {want}"
