@@ -130,7 +130,9 @@ class EstimatorConfig:
             -> 0.89 px on seed 3), but the symmetric can lost 3 of 30 crops on seed 2 and its
             MSPD rose (0.87 -> 1.24 px there): with keys constant round its axis, its width
             is held by the pull the outline exerts. About 0.05 s more per crop; the image
-            takes four times the memory (about 42 MB for a 224 px crop).
+            takes four times the memory: 42 MB for a whole 224 px crop, which is why the
+            estimator builds it for the mask's box (plus 10 % of the crop side) only, 27 MB for
+            a 150 px object and 5 MB at 36 px.
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.

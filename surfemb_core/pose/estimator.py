@@ -951,10 +951,17 @@ class PoseEstimator:
             )  # fmt: skip
         else:
             box = (0, 0, W - 1, H - 1)
+        # the image covers that box only (points beyond it read its border): 4 x 13 floats
+        # per node, so on the half-pixel grid a whole 224 px crop's image is 42 MB, the box of
+        # a 150 px object's 27 MB. Measured (2026-12-24, 10 crops of seeds 0 / 1 and 30 of
+        # seeds 2 / 3): median_total_s 0.37 / 0.39 -> 0.34 / 0.34 s; recall +1 crop net of
+        # 620 (the endpoints of BFGS move with float rounding, so single crops change)
+        x0, y0, x1, y1 = box
+        window = (slice(y0, y1 + 1), slice(x0, x1 + 1))
         image = refinement_image(
-            queries, pc.keys, box, cfg.refine_norm_keys, cfg.refine_norm_stride,
-            cfg.chunk_pixels, cfg.chunk_keys,
-            outline_mask=pc.mask > 0 if cfg.refine_half_pixel_outline else None,
+            queries[window], pc.keys, (0, 0, x1 - x0, y1 - y0), cfg.refine_norm_keys,
+            cfg.refine_norm_stride, cfg.chunk_pixels, cfg.chunk_keys,
+            outline_mask=(pc.mask > 0)[window] if cfg.refine_half_pixel_outline else None,
         )  # fmt: skip
 
         def run(R, t, n_points, max_iter, hess=None, info=None):
@@ -965,7 +972,7 @@ class PoseEstimator:
                 hess_inv0=hess, info=info, outlier=cfg.refine_outlier,
                 min_cos=cfg.refine_min_cos, mask_logits=pc.mask,
                 silhouette=cfg.refine_silhouette,
-                half_pixel_outline=cfg.refine_half_pixel_outline,
+                half_pixel_outline=cfg.refine_half_pixel_outline, image_box=box,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None

@@ -601,6 +601,7 @@ def refine_pose(
     mask_logits: torch.Tensor | None = None,
     silhouette: float = 0.0,
     half_pixel_outline: bool = False,
+    image_box: tuple[int, int, int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -618,6 +619,9 @@ def refine_pose(
         image: optional precomputed :func:`refinement_image` (shared by the refinements of a
             crop; nodes at pixel centres or at half pixels); by default it is computed around
             the visible points' projections.
+        image_box: (x0, y0, x1, y1) inclusive crop pixels that ``image`` covers, when it was
+            computed for that window of the crop only (``queries[y0:y1+1, x0:x1+1]``); None:
+            the whole crop. Points projecting outside the window read its border.
         valid: optional (H, W) bool; points projecting where it is False are left out.
         hess_inv0: optional (6, 6) initial inverse Hessian for BFGS (for example the final
             one of a previous refinement of the same crop from nearby: the objective is a
@@ -670,7 +674,12 @@ def refine_pose(
         image = refinement_image(
             queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys, outline
         )
-    sc = image_scale(image, h, w)  # the image's nodes per pixel
+    bx0, by0, bx1, by1 = (0, 0, w - 1, h - 1) if image_box is None else image_box
+    hb, wb = by1 - by0 + 1, bx1 - bx0 + 1  # the image's window, crop pixels
+    sc = image_scale(image, hb, wb)  # the image's nodes per pixel
+    Kb = np.array(K, dtype=np.float64)
+    Kb[0, 2] -= bx0
+    Kb[1, 2] -= by0
     centroid = cam.mean(dim=0)
     kv = keys[vis]
     prob = RefineProblem(
@@ -678,9 +687,9 @@ def refine_pose(
         centroid=centroid,
         keys=torch.cat([kv, kv.new_ones(kv.shape[0], 1)], dim=1),
         image=image,
-        K=np.diag([float(sc), float(sc), 1.0]) @ np.asarray(K, dtype=np.float64),
-        h=sc * (h - 1) + 1,
-        w=sc * (w - 1) + 1,
+        K=np.diag([float(sc), float(sc), 1.0]) @ Kb,
+        h=sc * (hb - 1) + 1,
+        w=sc * (wb - 1) + 1,
         scale=0.5 * diameter,
         outlier=float(outlier),
         n_keys=int(keys.shape[0]),

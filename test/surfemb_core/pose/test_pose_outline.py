@@ -73,3 +73,45 @@ def test_blocks_hold_each_node_and_its_right_and_lower_neighbours():
     x = x.permute(1, 2, 0)
     ref = torch.stack([x[:-1, :-1], x[:-1, 1:], x[1:, :-1], x[1:, 1:]], dim=2).reshape(35, 4, 3)
     assert torch.equal(_blocks(img), ref)
+
+
+@pytest.mark.parametrize("outline", [False, True])
+def test_refinement_on_a_window_equals_the_whole_crop(outline):
+    """The estimator builds the refinement image for the mask's box only (``image_box``): the
+    same denominators and nodes there, so the objective and the refined pose are the whole
+    crop's, for points that stay inside the window."""
+    from surfemb_core.pose.refine import refine_pose
+
+    g = torch.Generator().manual_seed(4)
+    h, w, e = 22, 26, 4
+    q = 3.0 * torch.randn(h, w, e, generator=g)
+    keys = torch.nn.functional.normalize(torch.randn(400, e, generator=g), dim=1)
+    u = torch.rand(400, 2, generator=g, dtype=torch.float64) * 24 - 12  # a 24 mm patch
+    points = torch.cat([u, torch.zeros(400, 1, dtype=torch.float64)], dim=1).float()
+    normals = torch.tensor([[0.0, 0.0, -1.0]]).expand(400, 3).contiguous()
+    K = np.array([[90.0, 0.0, 12.5], [0.0, 90.0, 10.5], [0.0, 0.0, 1.0]])
+    R0, t0 = np.eye(3), np.array([0.4, -0.3, 210.0])
+    mask = torch.zeros(h, w, dtype=torch.bool)
+    mask[5:16, 7:19] = True  # the patch covers about x 7..18, y 5..16
+    box = (3, 2, 22, 19)
+    x0, y0, x1, y1 = box
+    om = mask if outline else None
+    whole = refinement_image(q, keys, box, 400, 2, 64, 4096, om)
+    win = refinement_image(q[y0 : y1 + 1, x0 : x1 + 1], keys, (0, 0, x1 - x0, y1 - y0), 400, 2,
+                           64, 4096, None if om is None else om[y0 : y1 + 1, x0 : x1 + 1])
+    assert win.shape[0] < whole.shape[0]
+    args = (R0, t0, q, points, normals, keys, K, 30.0)
+    kw = dict(n_norm_keys=400, norm_stride=2, max_points=400, gtol=1e-6, chunk_pixels=64,
+              chunk_keys=4096, outlier=0.1)  # fmt: skip
+    a = refine_pose(*args, max_iter=10, image=whole, **kw)
+    b = refine_pose(*args, max_iter=10, image=win, image_box=box, **kw)
+    assert a is not None and b is not None
+    assert b[2] == pytest.approx(a[2], abs=1e-5)  # the objective at the start
+    assert b[3] == pytest.approx(a[3], abs=1e-5)  # and after ten BFGS steps
+    np.testing.assert_allclose(b[1], a[1], atol=1e-3)  # mm
+    np.testing.assert_allclose(b[0], a[0], atol=1e-5)
+    assert np.linalg.norm(a[1] - t0) > 0.01  # it moved
+    # started beside the window, the points read its border: finite, no read beyond it
+    off = refine_pose(R0, t0 + np.array([40.0, 35.0, 0.0]), *args[2:], max_iter=5, image=win,
+                      image_box=box, **kw)  # fmt: skip
+    assert off is not None and np.isfinite(off[2]) and np.isfinite(off[3])
