@@ -955,7 +955,7 @@ class PoseEstimator:
         # per node, so on the half-pixel grid a whole 224 px crop's image is 42 MB, the box of
         # a 150 px object's 27 MB. Measured (2026-12-24, 10 crops of seeds 0 / 1 and 30 of
         # seeds 2 / 3): median_total_s 0.37 / 0.39 -> 0.34 / 0.34 s; recall +1 crop net of
-        # 620 (the endpoints of BFGS move with float rounding, so single crops change)
+        # 1,040 (the endpoints of BFGS move with float rounding, so single crops change)
         x0, y0, x1, y1 = box
         window = (slice(y0, y1 + 1), slice(x0, x1 + 1))
         image = refinement_image(

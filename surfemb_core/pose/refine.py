@@ -621,7 +621,8 @@ def refine_pose(
             the visible points' projections.
         image_box: (x0, y0, x1, y1) inclusive crop pixels that ``image`` covers, when it was
             computed for that window of the crop only (``queries[y0:y1+1, x0:x1+1]``); None:
-            the whole crop. Points projecting outside the window read its border.
+            the whole crop (also when ``image`` is None). Points projecting outside the
+            window read its border.
         valid: optional (H, W) bool; points projecting where it is False are left out.
         hess_inv0: optional (6, 6) initial inverse Hessian for BFGS (for example the final
             one of a previous refinement of the same crop from nearby: the objective is a
@@ -674,6 +675,7 @@ def refine_pose(
         image = refinement_image(
             queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys, outline
         )
+        image_box = None  # computed here: the whole crop
     bx0, by0, bx1, by1 = (0, 0, w - 1, h - 1) if image_box is None else image_box
     hb, wb = by1 - by0 + 1, bx1 - bx0 + 1  # the image's window, crop pixels
     sc = image_scale(image, hb, wb)  # the image's nodes per pixel
