@@ -20,7 +20,8 @@ Per condition, whether the ground truth is identifiable to 0.1 d: the median ima
 (MSPD) of a 0.1 d depth error along the viewing ray, ``depth_motion_px``, against
 ``IDENTIFIABLE_MIN_PX`` (1 px; the 36 px object's is 0.3-0.4 px, every other condition's
 1.2-2.1 px). The JSON also gives the lowest recall over the identifiable conditions and the
-highest median MSPD over the sharp ones, per configuration.
+highest median MSPD over the sharp ones, per configuration. The JSON is strict: a figure with
+no value (the median MSPD of a condition where most crops got no pose) is ``null``.
 Per condition and configuration: recall (MSSD < 0.1 d), median MSPD of the best hypothesis
 (before refinement) and of the final pose, median wall and CPU seconds per crop. ``default`` is
 ``EstimatorConfig()``; ``authors`` the authors' configuration of the same method on the same
@@ -50,6 +51,7 @@ import torch
 import surfemb_core
 from surfemb_core.eval.metrics import mspd, mssd
 from surfemb_core.geometry.pose import Pose
+from surfemb_core.io import json_safe
 from surfemb_core.objects.model import load_bop_models
 from surfemb_core.objects.sampling import even_surface_samples, uniform_surface_samples
 from surfemb_core.pose import EstimatorConfig, PoseEstimator
@@ -397,7 +399,8 @@ def main(argv: list[str] | None = None) -> dict:
         sharp = [results[n][cname]["median_mspd_px"] for n in names if results[n]["sharp"]]
         out[f"max_median_mspd_sharp_px_{cname}"] = max(sharp) if sharp else None
     out["conditions"] = results
-    print(json.dumps(out))
+    out = json_safe(out)  # strict JSON: a condition without poses has MSPD null, not Infinity
+    print(json.dumps(out, allow_nan=False))
     return out
 
 

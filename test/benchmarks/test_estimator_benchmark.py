@@ -35,8 +35,12 @@ def test_benchmark_reports_every_condition_asked_for(capsys):
     assert big["identifiable"] and not small["identifiable"]
     assert last["not_identifiable"] == ["small_40px"]
     assert last["min_recall_identifiable_default"] == big["default"]["recall"]
-    assert last["max_median_mspd_sharp_px_authors"] == max(
-        last["conditions"][n]["authors"]["median_mspd_px"] for n in names
+    # the authors' configuration gets no pose at 36 px: its MSPD is null (strict JSON), so is
+    # the maximum over the sharp conditions
+    assert last["conditions"]["small_40px"]["authors"]["median_mspd_px"] is None
+    assert last["max_median_mspd_sharp_px_authors"] is None
+    assert last["max_median_mspd_sharp_px_default"] == max(
+        last["conditions"][n]["default"]["median_mspd_px"] for n in names
     )
 
 
