@@ -91,6 +91,18 @@ def _estimates(est, crops, surface):
     return [est.estimate(c.obs, surface, g) for c, g in zip(crops, gens)]
 
 
+def _assert_batch_is_sequential(est, crops, surface) -> None:
+    """``est.estimate_batch`` gives each crop ``est.estimate``'s hypotheses and pose, bit for
+    bit, with the generators ``crop_generators`` splits from the same seed."""
+    seq = _estimates(est, crops, surface)
+    bat = est.estimate_batch([c.obs for c in crops], [surface] * len(crops),
+                             torch.Generator().manual_seed(5))  # fmt: skip
+    for a, b in zip(seq, bat):
+        np.testing.assert_array_equal(a.hypotheses.score, b.hypotheses.score)
+        np.testing.assert_array_equal(a.pose.R_cam_obj, b.pose.R_cam_obj)
+        np.testing.assert_array_equal(a.pose.t_cam_obj, b.pose.t_cam_obj)
+
+
 def _close(a, b, diameter: float) -> None:
     """The same estimate up to float rounding: the same pose within 0.5 deg and 0.5 % of the
     diameter (the paths draw the same keys and solve the same P3P; BFGS then amplifies the
@@ -126,15 +138,9 @@ def test_torch_path_gives_the_compiled_paths_estimates(scene, compiled, torch_pa
 def test_torch_path_batch_is_bit_identical_to_estimate(scene, torch_path):
     """``estimate_batch`` keeps each crop's result bit-identical to ``estimate`` on the torch
     path too (one worker: the crops' sampling loops in lockstep, P3P batched across them)."""
-    obj, surface, crops = scene
-    est = PoseEstimator(dataclasses.replace(CFG, batch_workers=1))
-    seq = _estimates(est, crops, surface)
-    bat = est.estimate_batch([c.obs for c in crops], [surface] * len(crops),
-                             torch.Generator().manual_seed(5))  # fmt: skip
-    for a, b in zip(seq, bat):
-        np.testing.assert_array_equal(a.hypotheses.score, b.hypotheses.score)
-        np.testing.assert_array_equal(a.pose.R_cam_obj, b.pose.R_cam_obj)
-        np.testing.assert_array_equal(a.pose.t_cam_obj, b.pose.t_cam_obj)
+    _, surface, crops = scene
+    _assert_batch_is_sequential(PoseEstimator(dataclasses.replace(CFG, batch_workers=1)),
+                                crops, surface)  # fmt: skip
 
 
 @pytest.mark.gpu
@@ -152,11 +158,5 @@ def test_cuda_gives_the_cpus_estimates(scene, compiled):
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_batch_is_bit_identical_to_estimate(scene):
-    obj, surface, crops = scene
-    est = PoseEstimator(CFG, device="cuda")
-    seq = _estimates(est, crops, surface)
-    bat = est.estimate_batch([c.obs for c in crops], [surface] * len(crops),
-                             torch.Generator().manual_seed(5))  # fmt: skip
-    for a, b in zip(seq, bat):
-        np.testing.assert_array_equal(a.pose.R_cam_obj, b.pose.R_cam_obj)
-        np.testing.assert_array_equal(a.pose.t_cam_obj, b.pose.t_cam_obj)
+    _, surface, crops = scene
+    _assert_batch_is_sequential(PoseEstimator(CFG, device="cuda"), crops, surface)
