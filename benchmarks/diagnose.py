@@ -53,7 +53,7 @@ def _refine(cfg: EstimatorConfig, crop, surface, pose: Pose):
         cfg.refine_gtol, cfg.chunk_pixels, cfg.chunk_keys, valid=valid,
         outlier=cfg.refine_outlier, min_cos=cfg.refine_min_cos,
         mask_logits=as_t(obs.mask_logits), silhouette=cfg.refine_silhouette,
-        half_pixel_outline=cfg.refine_half_pixel_outline,
+        half_pixel_outline=cfg.refine_half_pixel_outline, outline=cfg.refine_outline,
     )  # fmt: skip
     if out is None:
         return pose, -np.inf

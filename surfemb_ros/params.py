@@ -56,6 +56,8 @@ ESTIMATOR_RANGES: dict[str, tuple] = {
     "refine_gtol": (1e-12, 1.0),
     "refine_min_cos": (0.0, 0.999),
     "refine_silhouette": (0.0, 100.0),
+    "refine_outline": (0.0, 100.0),
+    "refine_outline_explore": (0.0, 100.0),
     "depth_keep": (1e-3, 1.0),
     "depth_iterations": (1, 100),
     "chunk_pixels": (1, 1_000_000),

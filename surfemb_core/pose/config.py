@@ -114,6 +114,33 @@ class EstimatorConfig:
             them onto it (from the true pose it refines 1.6 % of the diameter too near, where
             the correspondences alone are within 0.5 %). About 0.08 s more per crop. Off
             because of the can.
+        refine_outline: weight of the outline term (``surfemb_core.pose.outline``) in the
+            final refinement (the polish, or the only refinement): the front-facing surface
+            points on the outline of their own projection (one per outline pixel, chosen at
+            the start of each refinement) are charged by their distance from the mask's
+            outline beyond a dead zone of 1 px inside and 0.5 px outside it (what the pixel
+            grid and the samples cannot resolve, so the term is zero at the true pose), with
+            a Welsch cost of scale 3 px that fades for points far off; outline points over
+            implausible correspondences (an occluder's queries) are left out. The term is
+            the weight times the mean cost over the outline points. Why: the correspondence
+            objective counts surface points, and points whose pixels carry no information (an
+            occluder's weak queries under a mask that says "object") gain by moving onto
+            informative pixels, which for an object whose keys change slowly across a face
+            pulls the pose too far; and where the keys are constant round an axis only the
+            outline holds the width. Nothing in the objective said the object must still
+            cover the mask. On since the fourth 2026-12-24 session. Measured on 80 crops per
+            condition (seeds 0 / 1 with 10, 2 / 3 with 30), with ``refine_outline_explore``
+            0.3: the thin plate 0.85 -> 0.93, the symmetric can 0.90 -> 0.99 (its median
+            MSPD 1.31 / 1.02 / 0.89 / 0.87 -> 0.72 / 0.74 / 0.75 / 0.67 px), the 36 px object
+            0.90 -> 0.95, and every other condition at 1.00 (it was 0.99 on four); 3.0 in
+            every round instead lost 8 crops of the real occluder (a term that strong finds
+            outline matches at wrong poses from a bad start). 0: off (the authors').
+        refine_outline_explore: weight of the outline term in the exploration rounds
+            (``refine_explore_rounds``), which find the basin from a hypothesis: weak there, so
+            that the correspondences lead. Measured (as above, 1,040 crops over the 13
+            conditions): within 0.1 d 1,029 with 0.3 in the rounds and 3.0 in the polish, 1,024
+            / 1,026 / 1,015 with 0.3 / 1.0 / 3.0 in every refinement, 1,008 without the term
+            (docs/python_api.md).
         refine_half_pixel_outline: the refinement image has nodes at every half pixel, and
             where a node lies between object and background pixels of the mask (probability
             >= 0.5) it takes the object pixels' values, so the background begins half a pixel
@@ -232,6 +259,8 @@ class EstimatorConfig:
     refine_min_cos: float = 0.0
     refine_silhouette: float = 0.0
     refine_half_pixel_outline: bool = True
+    refine_outline: float = 3.0
+    refine_outline_explore: float = 0.3
     depth_adjust: bool = True
     depth_keep: float = 0.8
     depth_iterations: int = 2
@@ -319,6 +348,10 @@ class EstimatorConfig:
             raise bad("score_points_per_pixel", "must be > 0")
         if not self.refine_silhouette >= 0:
             raise bad("refine_silhouette", "must be >= 0")
+        if not self.refine_outline >= 0:
+            raise bad("refine_outline", "must be >= 0")
+        if not self.refine_outline_explore >= 0:
+            raise bad("refine_outline_explore", "must be >= 0")
         if not 0 <= self.refine_min_cos < 1:
             raise bad("refine_min_cos", "must be in [0, 1)")
         if not 0 <= self.refine_outlier < 1:
@@ -353,7 +386,8 @@ class EstimatorConfig:
         kw = dict(
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
             refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, refine_min_cos=0.0,
-            refine_silhouette=0.0, refine_half_pixel_outline=False, stop_support=0,
+            refine_silhouette=0.0, refine_half_pixel_outline=False, refine_outline=0.0,
+            refine_outline_explore=0.0, stop_support=0,
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

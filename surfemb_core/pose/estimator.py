@@ -48,6 +48,7 @@ from surfemb_core.pose.hypotheses import (
     prune_solutions,
 )
 from surfemb_core.pose.kernels import warm_up_kernels
+from surfemb_core.pose.outline import outline_distance
 from surfemb_core.pose.p3p import p4p_select
 from surfemb_core.pose.refine import refine_pose, refinement_image
 from surfemb_core.pose.scoring import (
@@ -964,7 +965,11 @@ class PoseEstimator:
             outline_mask=(pc.mask > 0)[window] if cfg.refine_half_pixel_outline else None,
         )  # fmt: skip
 
-        def run(R, t, n_points, max_iter, hess=None, info=None):
+        # the outline term's distance field, shared by the refinements of this crop
+        use = max(cfg.refine_outline, cfg.refine_outline_explore) > 0
+        field = outline_distance(pc.mask) if use else None
+
+        def run(R, t, n_points, max_iter, outline, hess=None, info=None):
             out = refine_pose(
                 R, t, queries, pc.points, pc.normals, pc.keys, obs.K_crop, diameter,
                 max_iter, cfg.refine_norm_keys, cfg.refine_norm_stride, n_points,
@@ -973,6 +978,7 @@ class PoseEstimator:
                 min_cos=cfg.refine_min_cos, mask_logits=pc.mask,
                 silhouette=cfg.refine_silhouette,
                 half_pixel_outline=cfg.refine_half_pixel_outline, image_box=box,
+                outline=outline, outline_field=field,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None
@@ -992,7 +998,7 @@ class PoseEstimator:
                 ll_i, first, info = -math.inf, None, {}
                 for _ in range(cfg.refine_explore_rounds):
                     out = run(Ri, ti, cfg.refine_explore_points, cfg.refine_explore_iter,
-                              info.get("hess_inv"), info)  # fmt: skip
+                              cfg.refine_outline_explore, info.get("hess_inv"), info)  # fmt: skip
                     if out is None:
                         break
                     Ri, ti, a, ll_i = out
@@ -1019,7 +1025,7 @@ class PoseEstimator:
             h0 = None
         # polish: the visible surface re-selected at the refined pose, more points; BFGS
         # starts from the exploration's curvature estimate
-        out = run(R, t, cfg.refine_max_points, cfg.refine_max_iter, h0)
+        out = run(R, t, cfg.refine_max_points, cfg.refine_max_iter, cfg.refine_outline, h0)
         if out is None:
             if ll0 is None:
                 return R, t, None, False, chosen, cand_out

@@ -25,6 +25,7 @@ import torch
 
 from surfemb_core.pose.distributions import augment_keys, normalisers
 from surfemb_core.pose.kernels import refine_sums, visible_points_kernel
+from surfemb_core.pose.outline import OutlineTerm, outline_distance, outline_term
 from surfemb_core.pose.scoring import zbuffer
 from surfemb_core.pose.silhouette import (
     CONTOUR_MIN_LL_OVER_UNIFORM,
@@ -535,7 +536,7 @@ def _frontal(
     return vis[keep]
 
 
-def _trusted(term: SilhouetteTerm, prob: RefineProblem, keys: torch.Tensor):
+def _trusted(term: SilhouetteTerm | OutlineTerm, prob: RefineProblem, keys: torch.Tensor):
     """``term`` over the contour points whose correspondence log-likelihood at the initial
     pose is above ``log(1 / |S|) + CONTOUR_MIN_LL_OVER_UNIFORM`` (None if none is).
 
@@ -553,23 +554,32 @@ def _trusted(term: SilhouetteTerm, prob: RefineProblem, keys: torch.Tensor):
     return term.subset(f > -math.log(prob.n_keys) + CONTOUR_MIN_LL_OVER_UNIFORM)
 
 
-def _with_silhouette(prob: RefineProblem, term: SilhouetteTerm, K: np.ndarray | None = None):
-    """``prob.objective`` (negative mean log-likelihood) minus the silhouette term, with its
-    gradient, in the same six parameters. ``K``: the crop intrinsics of the term's mask
-    (default ``prob.K``; they differ when the refinement image has half-pixel nodes)."""
+def _with_silhouette(
+    prob: RefineProblem,
+    terms: SilhouetteTerm | OutlineTerm | list,
+    K: np.ndarray | None = None,
+):
+    """``prob.objective`` (negative mean log-likelihood) minus one or more mask terms (the
+    silhouette term, the outline term), with its gradient, in the same six parameters. ``K``:
+    the crop intrinsics of the terms' masks (default ``prob.K``; they differ when the
+    refinement image has half-pixel nodes)."""
     centroid = prob.centroid.double().cpu().numpy()
     K = prob.K if K is None else np.asarray(K, dtype=np.float64)
+    terms = terms if isinstance(terms, (list, tuple)) else [terms]
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         value, grad = prob.objective(theta)
         R = rodrigues(theta[:3] / prob.scale)
-        a = term.y @ R.T
-        f, gX = term.sums(a + (centroid + theta[3:]), K)
-        Mx = a.T @ gX
-        g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
-        g_w = left_jacobian(theta[:3] / prob.scale).T @ g_w / prob.scale
-        c = term.weight / term.n_points
-        return value - c * f, grad - c * np.concatenate([g_w, gX.sum(axis=0)])
+        J = left_jacobian(theta[:3] / prob.scale).T / prob.scale
+        for term in terms:
+            a = term.y @ R.T
+            f, gX = term.sums(a + (centroid + theta[3:]), K)
+            Mx = a.T @ gX
+            g_w = J @ np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
+            c = term.weight / term.n_points
+            value = value - c * f
+            grad = grad - c * np.concatenate([g_w, gX.sum(axis=0)])
+        return value, grad
 
     return objective
 
@@ -602,6 +612,8 @@ def refine_pose(
     silhouette: float = 0.0,
     half_pixel_outline: bool = False,
     image_box: tuple[int, int, int, int] | None = None,
+    outline: float = 0.0,
+    outline_field: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -641,6 +653,12 @@ def refine_pose(
             log-likelihoods are the correspondence part alone.
         half_pixel_outline: when ``image`` is None, compute it with half-pixel nodes and the
             outline of ``mask_logits > 0`` (``EstimatorConfig.refine_half_pixel_outline``).
+        outline: weight of the outline term (``surfemb_core.pose.outline``;
+            ``EstimatorConfig.refine_outline``); 0 or no ``mask_logits``: none. Like the
+            silhouette term it is added to what BFGS maximises, and the returned
+            log-likelihoods are the correspondence part alone.
+        outline_field: optional precomputed ``outline.outline_distance(mask_logits)`` (H, W)
+            (shared by the refinements of a crop).
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_explore_rounds``).
@@ -669,11 +687,11 @@ def refine_pose(
     vis, p, cam, px, py = vis[order], p[order], cam[order], px[order], py[order]
     if image is None:
         box = projection_box(px, py, h, w)
-        outline = None
+        outline_mask = None
         if half_pixel_outline and mask_logits is not None:
-            outline = mask_logits.to(queries.device) > 0
+            outline_mask = mask_logits.to(queries.device) > 0
         image = refinement_image(
-            queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys, outline
+            queries, keys, box, n_norm_keys, norm_stride, chunk_pixels, chunk_keys, outline_mask
         )
         image_box = None  # computed here: the whole crop
     bx0, by0, bx1, by1 = (0, 0, w - 1, h - 1) if image_box is None else image_box
@@ -707,10 +725,23 @@ def refine_pose(
         )  # fmt: skip
         if term is not None:
             term = _trusted(term, prob, keys[vis_all])
-    objective = prob.objective if term is None else _with_silhouette(prob, term, K)
+    terms = [] if term is None else [term]
+    if outline > 0 and mask_logits is not None:
+        if outline_field is None:
+            outline_field = outline_distance(mask_logits)
+        R0t = torch.from_numpy(np.asarray(R0)).to(points.device, points.dtype)
+        t0t = torch.from_numpy(np.asarray(t0)).to(points.device, points.dtype)
+        cam_all = points @ R0t.T + t0t
+        front = (((normals @ R0t.T) * cam_all).sum(dim=1) < 0).nonzero()[:, 0]
+        oterm = outline_term(cam_all[front], centroid, K, outline_field, outline, valid)
+        if oterm is not None:
+            oterm = _trusted(oterm, prob, keys[front])
+        if oterm is not None:
+            terms.append(oterm)
+    objective = prob.objective if not terms else _with_silhouette(prob, terms, K)
     theta0 = np.zeros(6)
     f0, _ = prob.objective(theta0)
-    g0 = f0 if term is None else objective(theta0)[0]
+    g0 = f0 if not terms else objective(theta0)[0]
     options: dict = {"maxiter": max_iter, "gtol": gtol}
     if hess_inv0 is not None and method == "BFGS":
         Hi = np.asarray(hess_inv0, dtype=np.float64)
@@ -730,7 +761,7 @@ def refine_pose(
     better = np.isfinite(res.fun) and res.fun <= g0
     theta = res.x if better else theta0
     R, t = prob.pose(theta, R0, t0)
-    if term is None:
+    if not terms:
         f1 = float(res.fun) if better else f0
     else:  # the correspondence part alone
         f1 = prob.objective(theta)[0] if better else f0

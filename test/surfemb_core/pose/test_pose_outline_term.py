@@ -1,0 +1,169 @@
+"""The refinement's outline term: its distance field, cost, gradient, the outline points it picks,
+and its pull on a pose whose correspondences say nothing about depth."""
+
+import numpy as np
+import pytest
+import torch
+
+from surfemb_core.pose.outline import (
+    INSIDE_PX,
+    OUTSIDE_PX,
+    OutlineTerm,
+    outline_cost,
+    outline_distance,
+    outline_term,
+)
+
+F, C, H = 300.0, 31.5, 64  # focal, principal point, crop size (pixels)
+K = np.array([[F, 0.0, C], [0.0, F, C], [0.0, 0.0, 1.0]])
+
+
+def _disk_logits(radius_px: float, h: int = H, c: float = C) -> np.ndarray:
+    yy, xx = np.mgrid[0:h, 0:h].astype(np.float64)
+    return np.where(np.hypot(xx - c, yy - c) <= radius_px, 6.0, -6.0)
+
+
+def test_outline_distance_matches_brute_force():
+    """Every pixel: the distance to the nearest pixel centre of the other class, minus half a
+    pixel, positive inside the mask."""
+    rng = np.random.default_rng(0)
+    m = rng.random((9, 11)) < 0.4
+    d = outline_distance(np.where(m, 1.0, -1.0))
+    ys, xs = np.mgrid[0:9, 0:11]
+    for y in range(9):
+        for x in range(11):
+            other = m != m[y, x]
+            r = np.hypot(ys[other] - y, xs[other] - x).min() - 0.5
+            assert d[y, x] == pytest.approx(r if m[y, x] else -r)
+
+
+def test_outline_cost_is_zero_in_the_dead_zone_and_grows_on_both_sides():
+    x = np.array([-OUTSIDE_PX, 0.0, INSIDE_PX, INSIDE_PX + 1, INSIDE_PX + 2, -OUTSIDE_PX - 1])
+    cost, dcost = outline_cost(x)
+    np.testing.assert_array_equal(cost[:3], 0.0)
+    assert 0 < cost[3] < cost[4] and dcost[3] > 0 and dcost[4] > 0  # inside: pull outwards
+    assert cost[5] == pytest.approx(cost[3]) and dcost[5] == pytest.approx(-dcost[3])
+    # it saturates: far off, the pull fades
+    far = outline_cost(np.array([INSIDE_PX + 3.0, INSIDE_PX + 30.0]))[1]
+    assert far[1] < 1e-6 * far[0]
+
+
+def test_outline_gradient_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    r = 15.0 * 400.0 / F * rng.uniform(0.7, 1.2, size=40)  # 2-5 px inside to 3 px outside
+    X = np.stack([r * np.cos(a), r * np.sin(a), np.full(40, 400.0)], axis=1)
+    term = OutlineTerm(np.zeros_like(X), outline_distance(_disk_logits(15.0)), 1.0, len(X))
+    f, gX = term.sums(X, K)
+    assert f < 0
+    num = np.zeros_like(X)
+    for i in range(len(X)):
+        for k in range(3):
+            d = np.zeros_like(X)
+            d[i, k] = 1e-6
+            num[i, k] = (term.sums(X + d, K)[0] - term.sums(X - d, K)[0]) / 2e-6
+    np.testing.assert_allclose(gX, num, rtol=1e-4, atol=1e-6)
+
+
+def _sphere(r_mm: float, z: float, n: int = 60_000, seed: int = 2):
+    """Samples of a sphere at depth z, its front-facing half, and the projected rim (px)."""
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    nrm = v / np.linalg.norm(v, axis=1, keepdims=True)
+    P = r_mm * nrm + np.array([0.0, 0.0, z])
+    front = (nrm * P).sum(axis=1) < 0
+    return P, nrm, front, F * r_mm / np.sqrt(z**2 - r_mm**2)
+
+
+def test_outline_term_picks_one_point_per_rim_pixel():
+    P, _, front, rim_px = _sphere(30.0, 400.0)
+    field = outline_distance(_disk_logits(rim_px))
+    term = outline_term(torch.from_numpy(P[front]), torch.zeros(3), K, field, 1.0)
+    assert term is not None and term.n > 50
+    px = F * term.y[:, 0] / term.y[:, 2] + C
+    py = F * term.y[:, 1] / term.y[:, 2] + C
+    r = np.hypot(px - C, py - C)
+    assert np.all(np.abs(r - rim_px) < 1.5), (r.min(), r.max(), rim_px)
+    pix = np.round(py).astype(int) * H + np.round(px).astype(int)
+    assert len(np.unique(pix)) == term.n  # one point per outline pixel
+    # at the true pose the outline lies in the dead zone: the term is 0
+    assert term.sums(term.y, K)[0] == 0.0
+    # points outside the camera image (valid False) are left out
+    valid = torch.ones(H, H, dtype=torch.bool)
+    valid[:, 32:] = False
+    half = outline_term(torch.from_numpy(P[front]), torch.zeros(3), K, field, 1.0, valid)
+    assert half is not None and np.all(F * half.y[:, 0] / half.y[:, 2] + C < 32)
+
+
+@pytest.mark.parametrize("scale", [1.12, 0.9])
+def test_outline_term_pulls_the_depth_back_when_the_correspondences_cannot(scale):
+    """A sphere whose keys are all equal: every pose scores the same likelihood, so without the
+    term the refinement stays where it starts, 12 % too far or 10 % too near. With the term it
+    moves the outline back into its dead zone, which bounds the remaining depth error (a pixel
+    of outline motion is ``z / rim_px`` of depth)."""
+    from surfemb_core.pose.refine import refine_pose
+
+    z, r_mm, h, c = 400.0, 30.0, 96, 47.5
+    Kc = np.array([[F, 0.0, c], [0.0, F, c], [0.0, 0.0, 1.0]])
+    v = np.random.default_rng(3).normal(size=(40_000, 3))
+    nrm = v / np.linalg.norm(v, axis=1, keepdims=True)
+    pts = torch.from_numpy(r_mm * nrm).float()  # object frame: centred on the origin
+    nrm_t = torch.from_numpy(nrm).float()
+    keys = torch.zeros(len(pts), 4)
+    keys[:, 0] = 1.0
+    queries = torch.zeros(h, h, 4)
+    rim_px = F * r_mm / np.sqrt(z**2 - r_mm**2)
+    logits = torch.from_numpy(_disk_logits(rim_px, h, c)).float()
+    t0 = np.array([0.0, 0.0, z * scale])
+
+    def refine(weight):
+        out = refine_pose(
+            np.eye(3), t0.copy(), queries, pts, nrm_t, keys, Kc, 2 * r_mm, 100, 1024, 2,
+            5_000, 1e-6, 64, 1024, mask_logits=logits, outline=weight,
+        )  # fmt: skip
+        return out[1][2]
+
+    assert refine(0.0) == pytest.approx(z * scale)
+    z1 = refine(1.0)
+    px_per_depth = rim_px / z  # outline motion (px) per mm of depth, about
+    err_px = (z1 - z) * px_per_depth  # > 0: too far, the outline inside the mask's
+    assert -OUTSIDE_PX - 0.6 < err_px < INSIDE_PX + 0.6, (z1, err_px)
+    assert abs(z1 - z) < 0.3 * abs(z * scale - z)
+
+
+def test_refinement_objective_with_both_mask_terms_matches_finite_differences():
+    """``refine._with_silhouette`` with the silhouette and the outline term together: the
+    gradient in the six pose parameters against central differences, and each term adds its
+    own part (the objective is the sum of the three)."""
+    from surfemb_core.pose.refine import RefineProblem, _with_silhouette
+    from surfemb_core.pose.silhouette import SilhouetteTerm
+
+    g = torch.Generator().manual_seed(0)
+    e = 4
+    prob = RefineProblem(
+        y=torch.randn(50, 3, generator=g, dtype=torch.float64) * 10,
+        centroid=torch.tensor([0.0, 0.0, 400.0], dtype=torch.float64),
+        keys=torch.randn(50, e + 1, generator=g, dtype=torch.float64),
+        image=torch.randn(H * H, 4, e + 1, generator=g, dtype=torch.float64), K=K, h=H, w=H,
+        scale=30.0, outlier=0.1, n_keys=3,
+    )  # fmt: skip
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    r = 15.0 * 400.0 / F
+    X = np.stack([r * np.cos(a), r * np.sin(a), np.full(40, 400.0)], axis=1)
+    y = X - np.array([0.0, 0.0, 400.0])
+    logits = np.clip((15.0 - np.hypot(*(np.mgrid[0:H, 0:H] - C))) * 6.0, -6.0, 6.0)
+    sil = SilhouetteTerm(y, np.stack([np.cos(a), np.sin(a)], 1), logits, 2.0, 50)
+    out = OutlineTerm(y, outline_distance(_disk_logits(13.0)), 3.0, 40)  # 2 px outside
+    both = _with_silhouette(prob, [sil, out])
+    theta = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 3.0])
+    f, grad = both(theta)
+    f_sil = _with_silhouette(prob, sil)(theta)[0]
+    f_out = _with_silhouette(prob, out)(theta)[0]
+    f0 = prob.objective(theta)[0]
+    assert f_out > f0  # the outline lies beyond the dead zone: it costs
+    assert f == pytest.approx(f0 + (f_sil - f0) + (f_out - f0))
+    num = np.zeros(6)
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = 1e-6
+        num[k] = (both(theta + d)[0] - both(theta - d)[0]) / 2e-6
+    np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
