@@ -128,19 +128,23 @@ class EstimatorConfig:
             informative pixels, which for an object whose keys change slowly across a face
             pulls the pose too far; and where the keys are constant round an axis only the
             outline holds the width. Nothing in the objective said the object must still
-            cover the mask. On since the fourth 2026-12-24 session. Measured on 80 crops per
-            condition (seeds 0 / 1 with 10, 2 / 3 with 30), with ``refine_outline_explore``
-            0.3: the thin plate 0.85 -> 0.93, the symmetric can 0.90 -> 0.99 (its median
-            MSPD 1.31 / 1.02 / 0.89 / 0.87 -> 0.72 / 0.74 / 0.75 / 0.67 px), the 36 px object
-            0.90 -> 0.95, and every other condition at 1.00 (it was 0.99 on four); 3.0 in
-            every round instead lost 8 crops of the real occluder (a term that strong finds
-            outline matches at wrong poses from a bad start). 0: off (the authors').
+            cover the mask. Default 0 (off, the authors' objective), because it trusts the
+            mask's outline to a pixel: on the benchmark's rendered masks (fourth 2026-12-24
+            session, 80 crops per condition, seeds 0 / 1 with 10 and 2 / 3 with 30), with 3.0
+            here and ``refine_outline_explore`` 0.3, the thin plate 0.85 -> 0.93, the
+            symmetric can 0.90 -> 0.99 (its median MSPD 1.31 / 1.02 / 0.89 / 0.87 -> 0.72 /
+            0.74 / 0.75 / 0.67 px), the 36 px object 0.90 -> 0.95, every other condition
+            1.00; but with the mask dilated or eroded by 2 px (a mask head a little too loose
+            or tight), 12 crops of seed 0: the sharp mug and the can 1.00 -> 0.00 dilated
+            (0.08-0.35 d too near) and eroded, and at 0.3 in every refinement still the can
+            0.17 / 0.25 and the mug 1.00 / 0.67 (dilated / eroded), where the objective
+            without the term keeps 1.00. Use it where the mask is exact to a pixel.
         refine_outline_explore: weight of the outline term in the exploration rounds
             (``refine_explore_rounds``), which find the basin from a hypothesis: weak there, so
             that the correspondences lead. Measured (as above, 1,040 crops over the 13
-            conditions): within 0.1 d 1,029 with 0.3 in the rounds and 3.0 in the polish, 1,024
-            / 1,026 / 1,015 with 0.3 / 1.0 / 3.0 in every refinement, 1,008 without the term
-            (docs/python_api.md).
+            conditions with exact masks): within 0.1 d 1,029 with 0.3 in the rounds and 3.0 in
+            the polish, 1,024 / 1,026 / 1,015 with 0.3 / 1.0 / 3.0 in every refinement, 1,008
+            without the term (docs/python_api.md). Default 0 (see ``refine_outline``).
         refine_half_pixel_outline: the refinement image has nodes at every half pixel, and
             where a node lies between object and background pixels of the mask (probability
             >= 0.5) it takes the object pixels' values, so the background begins half a pixel
@@ -259,8 +263,8 @@ class EstimatorConfig:
     refine_min_cos: float = 0.0
     refine_silhouette: float = 0.0
     refine_half_pixel_outline: bool = True
-    refine_outline: float = 3.0
-    refine_outline_explore: float = 0.3
+    refine_outline: float = 0.0
+    refine_outline_explore: float = 0.0
     depth_adjust: bool = True
     depth_keep: float = 0.8
     depth_iterations: int = 2

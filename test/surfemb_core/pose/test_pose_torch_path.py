@@ -29,13 +29,12 @@ from surfemb_core.pose.synthetic import fourier_key_fn, make_oracle_crop, oracle
 ASSETS = Path(surfemb_core.__file__).parent / "assets" / "objects"
 # small enough for seconds, and every stage on: sampling in chunks with the stopping rule,
 # two candidates explored (so the re-scoring runs), the polish, the half-pixel outline
-# The outline term (surfemb_core.pose.outline) is the same NumPy code on both paths; with it
-# on, BFGS's endpoint on a failed line search turns the float32 / float64 differences of the
-# correspondence objective into up to 1.4 deg, so the paths are compared without it, and
-# test_torch_path_with_the_outline_term_stays_on_target runs both with it.
+# The outline term (surfemb_core.pose.outline, off by default) is the same NumPy code on both
+# paths; with it on, BFGS's endpoint on a failed line search turns the float32 / float64
+# differences of the correspondence objective into up to 1.4 deg, so the paths are compared
+# without it, and test_torch_path_with_the_outline_term_stays_on_target runs it on torch.
 CFG = EstimatorConfig(n_samples=1_200, max_scored=150, refine_max_iter=40, refine_top_k=2,
-                      refine_explore_iter=20, refine_max_points=3_000,
-                      refine_outline=0.0)  # fmt: skip
+                      refine_explore_iter=20, refine_max_points=3_000)  # fmt: skip
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -141,11 +140,11 @@ def test_torch_path_gives_the_compiled_paths_estimates(scene, compiled, torch_pa
 
 
 def test_torch_path_with_the_outline_term_stays_on_target(scene, torch_path):
-    """With the default outline term on, the torch path's estimates are within 0.1 d of the
-    truth, as the compiled path's are (the same crops in the test above)."""
+    """With the outline term on (3.0 in the polish, 0.3 in the rounds), the torch path's
+    estimates are within 0.1 d of the truth, as the compiled path's are without it (the same
+    crops in the test above)."""
     obj, surface, crops = scene
-    cfg = dataclasses.replace(CFG, refine_outline=EstimatorConfig().refine_outline)
-    assert cfg.refine_outline > 0
+    cfg = dataclasses.replace(CFG, refine_outline=3.0, refine_outline_explore=0.3)
     verts = np.asarray(obj.mesh.vertices)
     for b, c in zip(_estimates(PoseEstimator(cfg), crops, surface), crops):
         assert b.pose is not None and b.refined
