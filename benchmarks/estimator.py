@@ -14,7 +14,8 @@ strong-noise occluded queries, a rotationally symmetric can (recall up to symmet
 10 % depth error, the issue's held-out mix (overlapping parts, area-uniform samples, scale
 25, noise 1.1 per dimension, mask +-4, a strong-noise band), and a real occluder (the same
 strong-noise band, but the mask is that of the visible part, with edges blurred by 1.5 px as a
-trained mask head's are).
+trained mask head's are), and the sharp mug with its mask dilated or eroded by 2 px (a mask head
+a little too loose or too tight).
 
 Per condition, whether the ground truth is identifiable to 0.1 d: the median image motion
 (MSPD) of a 0.1 d depth error along the viewing ray, ``depth_motion_px``, against
@@ -110,6 +111,11 @@ CONDITIONS: dict[str, dict] = {
         obj="mug", crop=dict(query_scale=20.0, band=0.35, band_noise=20.0 * STRONG,
                              band_visible=True, mask_blur=1.5),
     ),  # fmt: skip
+    # appended (fourth 2026-12-24 session): a mask head 2 px too loose or too tight, which
+    # the rendered masks above never are; a refinement term that trusts the outline to a
+    # pixel (``refine_outline``) fails here
+    "mask_dilated_2px": dict(obj="mug", crop=dict(query_scale=20.0, mask_offset_px=2.0)),
+    "mask_eroded_2px": dict(obj="mug", crop=dict(query_scale=20.0, mask_offset_px=-2.0)),
 }
 
 

@@ -132,6 +132,7 @@ def make_oracle_crop(
     pose: Pose | None = None,
     band_visible: bool = False,
     mask_blur: float = 0.0,
+    mask_offset_px: float = 0.0,
 ) -> OracleCrop:
     """Render an object at a random pose into a crop and build oracle network outputs.
 
@@ -171,6 +172,12 @@ def make_oracle_crop(
             default they still say "object" (a confident mask over occluded queries).
         mask_blur: standard deviation (pixels) of a Gaussian blur of the mask logits: a
             trained mask head is soft for a pixel or two at the silhouette (0 = a step).
+        mask_offset_px: the mask a little too loose (> 0) or too tight (< 0), as a trained
+            mask head can be: the mask logits say "object" on the pixels within this many
+            pixels (Euclidean, between pixel centres) of the silhouette (dilated), or only on
+            the silhouette's pixels farther than ``-mask_offset_px`` from the background
+            (eroded). Applied before ``band_visible``, truncation and the blur; the queries
+            and ``OracleCrop.mask`` keep the true silhouette.
 
     Returns:
         An ``OracleCrop``.
@@ -215,6 +222,10 @@ def make_oracle_crop(
         std = 1.0 if band_noise is None else band_noise
         queries[y0 : y0 + hgt] = rng.normal(0.0, std, size=(hgt, res, e)).astype(np.float32)
     seen = mask.copy()
+    if mask_offset_px > 0:
+        seen = scipy.ndimage.distance_transform_edt(~mask) <= mask_offset_px
+    elif mask_offset_px < 0:
+        seen = scipy.ndimage.distance_transform_edt(mask) > -mask_offset_px
     if band > 0 and band_visible and mask.any():
         seen[y0 : y0 + hgt] = False
     mask_logits = np.where(seen, mask_logit, -mask_logit).astype(np.float32)

@@ -73,3 +73,24 @@ def _dilate(m: np.ndarray, r: int) -> np.ndarray:
 
 def _erode(m: np.ndarray) -> np.ndarray:
     return ~_dilate(~m, 1)
+
+
+@pytest.mark.parametrize("offset", [2.0, -2.0, 1.0])
+def test_mask_offset_dilates_or_erodes_by_euclidean_distance(mug_samples, offset):
+    """``mask_offset_px``: brute force over pixel centres. Dilated: object where some
+    silhouette pixel is within the offset; eroded: object where every background pixel is
+    farther. The queries and the true silhouette are those of the exact mask."""
+    exact = _crop(mug_samples, band=0.0)
+    off = _crop(mug_samples, band=0.0, mask_offset_px=offset)
+    np.testing.assert_array_equal(exact.obs.queries, off.obs.queries)
+    np.testing.assert_array_equal(exact.mask, off.mask)
+    m = exact.mask
+    src = np.stack(np.nonzero(m if offset > 0 else ~m), axis=1)
+    got = off.obs.mask_logits > 0
+    near = _dilate(m, 4) & _dilate(~m, 4)  # every pixel within 4 px of the silhouette
+    assert near.sum() > 100
+    for y, x in zip(*np.nonzero(near)):
+        d = np.hypot(src[:, 0] - y, src[:, 1] - x).min()
+        want = d <= offset if offset > 0 else d > -offset
+        assert got[y, x] == want, (y, x, d)
+    assert (got.sum() > m.sum()) == (offset > 0)
