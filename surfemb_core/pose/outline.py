@@ -50,6 +50,9 @@ OUTSIDE_PX = 0.5
 # scale of the Welsch cost beyond the dead zone, pixels: the pull peaks this far / sqrt(2)
 # beyond the dead zone and fades for points several times farther off
 REACH_PX = 3.0
+# the distance of every pixel when the mask has no outline (all object or all background):
+# far enough that the cost is flat, finite so that its gradient is 0, not NaN
+FAR_PX = 1e6
 
 
 def outline_distance(logits: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -64,13 +67,13 @@ def outline_distance(logits: torch.Tensor | np.ndarray) -> np.ndarray:
 
     Returns:
         (H, W) float64 distances (Euclidean, to the nearest pixel centre of the other class,
-        minus half a pixel).
+        minus half a pixel); ``+-FAR_PX`` everywhere when the mask has no outline.
     """
     if isinstance(logits, torch.Tensor):
         logits = logits.detach().cpu().numpy()
     m = np.asarray(logits) > 0
-    if not m.any() or m.all():
-        return np.where(m, np.inf, -np.inf)
+    if not m.any() or m.all():  # no outline: every point equally far (a constant cost)
+        return np.where(m, FAR_PX, -FAR_PX)
     d_in = scipy.ndimage.distance_transform_edt(m)
     d_out = scipy.ndimage.distance_transform_edt(~m)
     return np.where(m, d_in - 0.5, 0.5 - d_out)

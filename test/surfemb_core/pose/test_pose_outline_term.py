@@ -167,3 +167,15 @@ def test_refinement_objective_with_both_mask_terms_matches_finite_differences():
         d[k] = 1e-6
         num[k] = (both(theta + d)[0] - both(theta - d)[0]) / 2e-6
     np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
+
+
+def test_a_mask_without_outline_gives_a_flat_term():
+    """All object or all background: a finite field, a constant cost and a zero gradient (not
+    NaN), so a crop filled by the object cannot break BFGS."""
+    X = np.array([[0.0, 0.0, 400.0], [5.0, -3.0, 410.0]])
+    for logits in (np.full((H, H), 6.0), np.full((H, H), -6.0)):
+        field = outline_distance(logits)
+        assert np.all(np.isfinite(field))
+        f, gX = OutlineTerm(np.zeros_like(X), field, 1.0, 2).sums(X, K)
+        assert np.isfinite(f)
+        np.testing.assert_array_equal(gX, 0.0)
