@@ -29,6 +29,13 @@ Outline points whose correspondence at the start is implausible (worse than a te
 uniform guess: an occluder's or confident noise's queries) are left out, as for the silhouette
 term (``refine._trusted``): where an occluder hides the outline, the mask's outline is the
 occluder's edge, not the object's.
+
+Off by default (``EstimatorConfig.refine_outline`` = ``refine_outline_explore`` = 0): the term
+trusts the mask's outline to a pixel. On the benchmark's rendered masks it takes the thin plate
+from 0.85 to 0.93 and the symmetric can from 0.90 to 0.99, but with the mask 2 px too loose or
+too tight (``benchmarks.estimator`` conditions ``mask_dilated_2px`` / ``mask_eroded_2px``) the
+sharp mug falls from 0.90-1.00 to 0.50-0.70 (docs/python_api.md, "fourth session"). Use it
+where the mask is exact to a pixel (rendered, or cut from a depth image).
 """
 
 from __future__ import annotations
