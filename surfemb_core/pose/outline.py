@@ -40,14 +40,13 @@ where the mask is exact to a pixel (rendered, or cut from a depth image).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.ndimage
 import torch
 
-from surfemb_core.pose.silhouette import _bilinear
+from surfemb_core.pose.silhouette import PerPointTerm, _bilinear
 
 # dead zone of the outline distance, pixels: an outline point up to this far inside the mask's
 # outline ...
@@ -96,7 +95,7 @@ def outline_cost(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class OutlineTerm:
+class OutlineTerm(PerPointTerm):
     """Fixed data of the outline term of one refinement.
 
     Attributes:
@@ -115,20 +114,6 @@ class OutlineTerm:
     weight: float
     n_points: int
     index: np.ndarray | None = None
-
-    @property
-    def n(self) -> int:
-        return int(self.y.shape[0])
-
-    def subset(self, keep: np.ndarray) -> OutlineTerm | None:
-        """The term over the points where ``keep`` (n,) bool is True (None if none is); the
-        divisor ``n_points`` is unchanged."""
-        keep = np.asarray(keep, dtype=bool)
-        if not keep.any():
-            return None
-        return dataclasses.replace(
-            self, y=self.y[keep], index=None if self.index is None else self.index[keep]
-        )
 
     def sums(self, X: np.ndarray, K: np.ndarray) -> tuple[float, np.ndarray]:
         """Minus the sum of the costs at camera-frame positions ``X`` and its gradient.

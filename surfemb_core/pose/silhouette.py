@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -46,8 +47,30 @@ DELTA_PX = 1.0
 CONTOUR_MIN_LL_OVER_UNIFORM = math.log(0.1)
 
 
+class PerPointTerm:
+    """What the refinement's mask terms share: ``y`` (n, 3) points, ``index`` (n,) rows or
+    None, and the per-point fields named in ``PER_POINT``, which :meth:`subset` slices."""
+
+    PER_POINT: ClassVar[tuple[str, ...]] = ("y",)
+
+    @property
+    def n(self) -> int:
+        return int(self.y.shape[0])
+
+    def subset(self, keep: np.ndarray):
+        """The term over the points where ``keep`` (n,) bool is True (None if none is); the
+        divisor ``n_points`` is unchanged."""
+        keep = np.asarray(keep, dtype=bool)
+        if not keep.any():
+            return None
+        rows = {name: getattr(self, name)[keep] for name in self.PER_POINT}
+        if self.index is not None:
+            rows["index"] = self.index[keep]
+        return dataclasses.replace(self, **rows)
+
+
 @dataclass(frozen=True)
-class SilhouetteTerm:
+class SilhouetteTerm(PerPointTerm):
     """Fixed data of the silhouette term of one refinement.
 
     Attributes:
@@ -69,20 +92,7 @@ class SilhouetteTerm:
     n_points: int
     index: np.ndarray | None = None
 
-    @property
-    def n(self) -> int:
-        return int(self.y.shape[0])
-
-    def subset(self, keep: np.ndarray) -> SilhouetteTerm | None:
-        """The term over the contour points where ``keep`` (n,) bool is True (None if none
-        is); the divisor ``n_points`` is unchanged."""
-        keep = np.asarray(keep, dtype=bool)
-        if not keep.any():
-            return None
-        return dataclasses.replace(
-            self, y=self.y[keep], normal2d=self.normal2d[keep],
-            index=None if self.index is None else self.index[keep],
-        )  # fmt: skip
+    PER_POINT = ("y", "normal2d")
 
     def sums(
         self, X: np.ndarray, K: np.ndarray

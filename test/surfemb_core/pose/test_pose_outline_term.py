@@ -130,45 +130,6 @@ def test_outline_term_pulls_the_depth_back_when_the_correspondences_cannot(scale
     assert abs(z1 - z) < 0.3 * abs(z * scale - z)
 
 
-def test_refinement_objective_with_both_mask_terms_matches_finite_differences():
-    """``refine._with_silhouette`` with the silhouette and the outline term together: the
-    gradient in the six pose parameters against central differences, and each term adds its
-    own part (the objective is the sum of the three)."""
-    from surfemb_core.pose.refine import RefineProblem, _with_silhouette
-    from surfemb_core.pose.silhouette import SilhouetteTerm
-
-    g = torch.Generator().manual_seed(0)
-    e = 4
-    prob = RefineProblem(
-        y=torch.randn(50, 3, generator=g, dtype=torch.float64) * 10,
-        centroid=torch.tensor([0.0, 0.0, 400.0], dtype=torch.float64),
-        keys=torch.randn(50, e + 1, generator=g, dtype=torch.float64),
-        image=torch.randn(H * H, 4, e + 1, generator=g, dtype=torch.float64), K=K, h=H, w=H,
-        scale=30.0, outlier=0.1, n_keys=3,
-    )  # fmt: skip
-    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-    r = 15.0 * 400.0 / F
-    X = np.stack([r * np.cos(a), r * np.sin(a), np.full(40, 400.0)], axis=1)
-    y = X - np.array([0.0, 0.0, 400.0])
-    logits = np.clip((15.0 - np.hypot(*(np.mgrid[0:H, 0:H] - C))) * 6.0, -6.0, 6.0)
-    sil = SilhouetteTerm(y, np.stack([np.cos(a), np.sin(a)], 1), logits, 2.0, 50)
-    out = OutlineTerm(y, outline_distance(_disk_logits(13.0)), 3.0, 40)  # 2 px outside
-    both = _with_silhouette(prob, [sil, out])
-    theta = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 3.0])
-    f, grad = both(theta)
-    f_sil = _with_silhouette(prob, sil)(theta)[0]
-    f_out = _with_silhouette(prob, out)(theta)[0]
-    f0 = prob.objective(theta)[0]
-    assert f_out > f0  # the outline lies beyond the dead zone: it costs
-    assert f == pytest.approx(f0 + (f_sil - f0) + (f_out - f0))
-    num = np.zeros(6)
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = 1e-6
-        num[k] = (both(theta + d)[0] - both(theta - d)[0]) / 2e-6
-    np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
-
-
 def test_a_mask_without_outline_gives_a_flat_term():
     """All object or all background: a finite field, a constant cost and a zero gradient (not
     NaN), so a crop filled by the object cannot break BFGS."""

@@ -1,6 +1,7 @@
 """The refinement's silhouette term: gradient, its two-sidedness, and the contour it picks."""
 
 import numpy as np
+import pytest
 import torch
 
 from surfemb_core.pose.silhouette import DELTA_PX, SilhouetteTerm, contour_term
@@ -84,32 +85,68 @@ def test_contour_term_picks_the_rim_of_a_sphere():
     assert np.all((term.normal2d * radial).sum(axis=1) > 0.9)
 
 
-def test_refinement_objective_with_silhouette_matches_finite_differences():
-    """The refinement's objective plus the silhouette term (``refine._with_silhouette``): its
-    gradient in the six pose parameters against central differences."""
-    from surfemb_core.pose.refine import RefineProblem, _with_silhouette
+def _random_problem():
+    """A small refinement problem with a random image and keys (float64)."""
+    from surfemb_core.pose.refine import RefineProblem
 
     g = torch.Generator().manual_seed(0)
     e = 4
-    prob = RefineProblem(
+    return RefineProblem(
         y=torch.randn(50, 3, generator=g, dtype=torch.float64) * 10,
         centroid=torch.tensor([0.0, 0.0, 400.0], dtype=torch.float64),
         keys=torch.randn(50, e + 1, generator=g, dtype=torch.float64),
         image=torch.randn(H * H, 4, e + 1, generator=g, dtype=torch.float64), K=K, h=H, w=H,
         scale=30.0, outlier=0.1, n_keys=3,
     )  # fmt: skip
-    X, n2 = _ring(15.0 * 400.0 / F, 400.0, n=40)
-    term = SilhouetteTerm(X - np.array([0.0, 0.0, 400.0]), n2, _disk_logits(15.0), 2.0, 50)
-    objective = _with_silhouette(prob, term)
-    theta = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 3.0])
-    f, grad = objective(theta)
-    assert f > prob.objective(theta)[0]  # the term (<= 0) is subtracted from a log-likelihood
+
+
+THETA = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 3.0])
+
+
+def _assert_gradient_matches_central_differences(objective, theta=THETA) -> None:
+    _, grad = objective(theta)
     num = np.zeros(6)
     for k in range(6):
         d = np.zeros(6)
         d[k] = 1e-6
         num[k] = (objective(theta + d)[0] - objective(theta - d)[0]) / 2e-6
     np.testing.assert_allclose(grad, num, rtol=1e-4, atol=1e-7)
+
+
+def test_refinement_objective_with_silhouette_matches_finite_differences():
+    """The refinement's objective plus the silhouette term (``refine._with_silhouette``): its
+    gradient in the six pose parameters against central differences."""
+    from surfemb_core.pose.refine import _with_silhouette
+
+    prob = _random_problem()
+    X, n2 = _ring(15.0 * 400.0 / F, 400.0, n=40)
+    term = SilhouetteTerm(X - np.array([0.0, 0.0, 400.0]), n2, _disk_logits(15.0), 2.0, 50)
+    objective = _with_silhouette(prob, term)
+    # the term (<= 0) is subtracted from a log-likelihood
+    assert objective(THETA)[0] > prob.objective(THETA)[0]
+    _assert_gradient_matches_central_differences(objective)
+
+
+def test_refinement_objective_with_both_mask_terms_matches_finite_differences():
+    """``refine._with_silhouette`` with the silhouette and the outline term together: each
+    term adds its own part (the objective is the sum of the three), and the gradient matches
+    central differences."""
+    from surfemb_core.pose.outline import OutlineTerm, outline_distance
+    from surfemb_core.pose.refine import _with_silhouette
+
+    prob = _random_problem()
+    X, n2 = _ring(15.0 * 400.0 / F, 400.0, n=40)
+    y = X - np.array([0.0, 0.0, 400.0])
+    sil = SilhouetteTerm(y, n2, _disk_logits(15.0), 2.0, 50)
+    mask13 = np.where(_disk_logits(13.0) > 0, 6.0, -6.0)  # the ring lies 2 px outside it
+    out = OutlineTerm(y, outline_distance(mask13), 3.0, 40)
+    both = _with_silhouette(prob, [sil, out])
+    f0 = prob.objective(THETA)[0]
+    f_sil = _with_silhouette(prob, sil)(THETA)[0]
+    f_out = _with_silhouette(prob, out)(THETA)[0]
+    assert f_out > f0  # beyond the outline term's dead zone: it costs
+    assert both(THETA)[0] == pytest.approx(f0 + (f_sil - f0) + (f_out - f0))
+    _assert_gradient_matches_central_differences(both)
 
 
 def test_contour_points_over_untrusted_correspondences_are_left_out():
@@ -142,4 +179,5 @@ def test_contour_points_over_untrusted_correspondences_are_left_out():
     assert set(left) <= set(kept.index.tolist())
     assert not set(right) & set(kept.index.tolist())
     np.testing.assert_array_equal(kept.y, term.y[kept.index])
+    np.testing.assert_array_equal(kept.normal2d, term.normal2d[kept.index])
     assert kept.n_points == n
