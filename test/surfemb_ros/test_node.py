@@ -117,9 +117,13 @@ def _direct(oracle, frame_msgs, sec, nanosec, seed=0, **over):
 
 def test_poses_have_the_input_header_and_equal_the_core(graph, oracle, frame):
     msgs = frame_messages(frame, 1234, 567_000, frame_id="cam_optical")
-    n0 = graph.count("detections")
+    n0, p0 = graph.count("detections"), graph.count("poses")
     graph.publish(msgs)
-    assert graph.wait_for(lambda: graph.count("detections") > n0, 60)
+    # both topics: DDS delivers them to this subscriber independently, so the detections can
+    # arrive before the poses (seen once in CI: the poses list was still empty)
+    assert graph.wait_for(
+        lambda: graph.count("detections") > n0 and graph.count("poses") > p0, 60
+    )
     _wait_frames(graph, graph.node.counters["frames_received"])
     det = graph.messages("detections")[-1]
     poses = graph.messages("poses")[-1]
