@@ -118,33 +118,44 @@ class EstimatorConfig:
             final refinement (the polish, or the only refinement): the front-facing surface
             points on the outline of their own projection (one per outline pixel, chosen at
             the start of each refinement) are charged by their distance from the mask's
-            outline beyond a dead zone of 1 px inside and 0.5 px outside it (what the pixel
-            grid and the samples cannot resolve, so the term is zero at the true pose), with
-            a Welsch cost of scale 3 px that fades for points far off; outline points over
-            implausible correspondences (an occluder's queries) are left out. The term is
-            the weight times the mean cost over the outline points. Why: the correspondence
-            objective counts surface points, and points whose pixels carry no information (an
+            outline, less the uniform mask offset that fits them best
+            (``refine_outline_free_offset``), beyond a dead zone of 1 px inside and 0.5 px
+            outside (what the pixel grid and the samples cannot resolve), with a Welsch cost
+            of scale 3 px that fades for points far off; outline points over implausible
+            correspondences (an occluder's queries) are left out. The term is the weight
+            times the mean cost over the outline points. Why: the correspondence objective
+            counts surface points, and points whose pixels carry no information (an
             occluder's weak queries under a mask that says "object") gain by moving onto
             informative pixels, which for an object whose keys change slowly across a face
             pulls the pose too far; and where the keys are constant round an axis only the
             outline holds the width. Nothing in the objective said the object must still
-            cover the mask. Default 0 (off, the authors' objective), because it trusts the
-            mask's outline to a pixel: on the benchmark's rendered masks (fourth 2026-12-24
-            session, 80 crops per condition, seeds 0 / 1 with 10 and 2 / 3 with 30), with 3.0
-            here and ``refine_outline_explore`` 0.3, the thin plate 0.85 -> 0.93, the
-            symmetric can 0.90 -> 0.99 (its median MSPD 1.31 / 1.02 / 0.89 / 0.87 -> 0.72 /
-            0.74 / 0.75 / 0.67 px), the 36 px object 0.90 -> 0.95, every other condition
-            1.00; but with the mask dilated or eroded by 2 px (a mask head a little too loose
-            or tight), 12 crops of seed 0: the sharp mug and the can 1.00 -> 0.00 dilated
-            (0.08-0.35 d too near) and eroded, and at 0.3 in every refinement still the can
-            0.17 / 0.25 and the mug 1.00 / 0.67 (dilated / eroded), where the objective
-            without the term keeps 1.00. Use it where the mask is exact to a pixel.
+            cover the mask. On by default since the fifth 2026-12-24 session (3.0 here,
+            ``refine_outline_explore`` 0.3), measured on 80 crops per condition (seeds 0 / 1
+            with 10, 2 / 3 with 30) against the objective without it: the thin plate 0.85 ->
+            0.94, the symmetric can 0.90 -> 0.975 (its median MSPD 0.94 -> 0.81 px), the
+            masks 2 px too loose / tight 0.99 / 1.00 -> 1.00 / 1.00, truncated, the
+            confident mask and the held-out mix +1 each, the others equal (net +21 -4 of
+            1,200 crops). 0: off (the authors' objective).
         refine_outline_explore: weight of the outline term in the exploration rounds
             (``refine_explore_rounds``), which find the basin from a hypothesis: weak there, so
-            that the correspondences lead. Measured (as above, 1,040 crops over the 13
-            conditions with exact masks): within 0.1 d 1,029 with 0.3 in the rounds and 3.0 in
-            the polish, 1,024 / 1,026 / 1,015 with 0.3 / 1.0 / 3.0 in every refinement, 1,008
-            without the term (docs/python_api.md). Default 0 (see ``refine_outline``).
+            that the correspondences lead. Measured (fourth 2026-12-24 session, without the
+            free offset, 1,040 crops over the 13 conditions with exact masks): within 0.1 d
+            1,029 with 0.3 in the rounds and 3.0 in the polish, 1,024 / 1,026 / 1,015 with
+            0.3 / 1.0 / 3.0 in every refinement, 1,008 without the term
+            (docs/python_api.md).
+        refine_outline_free_offset: the outline term fits a uniform offset of the mask's
+            outline per evaluation (``outline.best_offset``: the offset that minimises the
+            cost, so that the gradient needs no derivative of it) and charges the distances
+            less that offset. Why: a mask head is often a pixel or two too loose or too tight
+            all round, and a term that trusts the outline to a pixel then drags the pose
+            nearer or farther: with the mask 2 px off (``benchmarks.estimator`` conditions
+            ``mask_dilated_2px`` / ``mask_eroded_2px``, 80 crops each) the sharp mug's
+            recall is 0.56 / 0.53 without the free offset and 1.00 / 1.00 with it. The
+            depth cue that remains is the outline's shape (a depth error scales the outline,
+            which a uniform offset only matches for a circle); on exact masks the plate and
+            the can keep what the term gained (0.93 / 0.99 trusting the mask, 0.94 / 0.975
+            with the free offset). False: trust the mask's outline (rendered masks, masks
+            cut from depth).
         refine_half_pixel_outline: the refinement image has nodes at every half pixel, and
             where a node lies between object and background pixels of the mask (probability
             >= 0.5) it takes the object pixels' values, so the background begins half a pixel
@@ -263,8 +274,9 @@ class EstimatorConfig:
     refine_min_cos: float = 0.0
     refine_silhouette: float = 0.0
     refine_half_pixel_outline: bool = True
-    refine_outline: float = 0.0
-    refine_outline_explore: float = 0.0
+    refine_outline: float = 3.0
+    refine_outline_explore: float = 0.3
+    refine_outline_free_offset: bool = True
     depth_adjust: bool = True
     depth_keep: float = 0.8
     depth_iterations: int = 2

@@ -979,6 +979,7 @@ class PoseEstimator:
                 silhouette=cfg.refine_silhouette,
                 half_pixel_outline=cfg.refine_half_pixel_outline, image_box=box,
                 outline=outline, outline_field=field,
+                outline_free_offset=cfg.refine_outline_free_offset,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None

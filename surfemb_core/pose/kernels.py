@@ -1,9 +1,10 @@
 """Compiled CPU kernels (Numba) for the estimator's per-element loops.
 
-Six loops: the refinement objective (:func:`refine_sums`), the refinement's visible surface
+Eight loops: the refinement objective (:func:`refine_sums`), the refinement's visible surface
 (``visible_points_kernel``), the scoring z-buffers (``zbuffer_indices_kernel``), ``s_C``
-(``corr_scores_kernel``), the in-block key draws (``sample_in_blocks_kernel``) and the
-exponential sums of the softmax normalisers (``exp_sums_kernel``). In torch or
+(``corr_scores_kernel``), the in-block key draws (``sample_in_blocks_kernel``), the
+exponential sums of the softmax normalisers (``exp_sums_kernel``), and the outline term's sums
+(``outline_sums_kernel``) with its free mask offset (``best_offset_kernel``). In torch or
 NumPy each is a dozen or more array operations per element, each a pass over memory plus a
 fixed call overhead; fused, each element is touched once. The torch / NumPy implementations
 they replace stay beside their callers: they are the references the tests hold the kernels
@@ -476,6 +477,127 @@ def _corr_scores_py(
 corr_scores_kernel = _compile(_corr_scores_py)
 
 
+def _best_offset_py(
+    x: np.ndarray, inside: float, outside: float, reach: float, step: float
+) -> float:
+    """The outline term's free mask offset (``outline.best_offset``, its NumPy reference): the
+    ``delta`` minimising ``sum cost(x - delta)`` of the dead-zone Welsch cost, by a grid of
+    ``step`` pixels within ``2 reach`` of the median, then Newton's method kept in the
+    bracket round the best node by bisection. A grid node per pass over ``x``, no arrays."""
+    n = x.shape[0]
+    if n == 0:
+        return 0.0
+    med = float(np.median(x))
+    lo, hi = med - 2.0 * reach, med + 2.0 * reach
+    m = max(2, int(math.ceil((hi - lo) / step)) + 1)
+    b2 = reach * reach
+    best, ib = math.inf, 0
+    for j in range(m):
+        d = lo + (hi - lo) * j / (m - 1)
+        s = 0.0
+        for i in range(n):
+            r = x[i] - d
+            u = max(r - inside, 0.0) + min(r + outside, 0.0)
+            s += b2 * (1.0 - math.exp(-u * u / b2))
+        if s < best:
+            best, ib = s, j
+    a = lo + (hi - lo) * max(ib - 1, 0) / (m - 1)
+    b = lo + (hi - lo) * min(ib + 1, m - 1) / (m - 1)
+    d = lo + (hi - lo) * ib / (m - 1)
+    for _ in range(60):
+        g1, g2 = 0.0, 0.0
+        for i in range(n):
+            r = x[i] - d
+            u = max(r - inside, 0.0) + min(r + outside, 0.0)
+            if u != 0.0:
+                e = math.exp(-u * u / b2)
+                g1 -= 2.0 * u * e
+                g2 += 2.0 * e * (1.0 - 2.0 * u * u / b2)
+        if g1 > 0:
+            b = d
+        else:
+            a = d
+        nd = d - g1 / g2 if g2 > 0 else 0.5 * (a + b)
+        if not a < nd < b:
+            nd = 0.5 * (a + b)
+        if abs(nd - d) <= 1e-12 * max(1.0, abs(d)) or b - a <= 1e-12:
+            return nd
+        d = nd
+    return d
+
+
+best_offset_kernel = _compile(_best_offset_py)
+# what the outline kernel calls: compiled where Numba is, so that it compiles with it
+_best_offset_call = best_offset_kernel if best_offset_kernel is not None else _best_offset_py
+
+
+def _outline_sums_py(
+    X: np.ndarray,
+    K: np.ndarray,
+    field: np.ndarray,
+    free_offset: bool,
+    inside: float,
+    outside: float,
+    reach: float,
+    step: float,
+    gX: np.ndarray,
+) -> float:
+    """The outline term's sums (``outline.OutlineTerm.sums``, its NumPy reference): minus the
+    summed dead-zone Welsch cost of the points ``X`` (n, 3, camera frame, mm) at their
+    bilinear distance in ``field`` (H, W), less the fitted mask offset when ``free_offset``;
+    writes ``d f / d X`` into ``gX`` (n, 3) and returns ``f``. The bilinear sample is the
+    silhouette term's (``silhouette._bilinear``: clamped to the image, no derivative along a
+    clamped coordinate)."""
+    n = X.shape[0]
+    h, w = field.shape
+    x = np.empty(n)
+    gx = np.empty(n)
+    gy = np.empty(n)
+    ex = np.empty(n)
+    ey = np.empty(n)
+    iz = np.empty(n)
+    for i in range(n):
+        z = max(X[i, 2], 1e-6)
+        iz[i] = 1.0 / z
+        ex[i] = (K[0, 0] * X[i, 0] + K[0, 1] * X[i, 1]) * iz[i]
+        ey[i] = (K[1, 1] * iz[i]) * X[i, 1]
+        px = ex[i] + K[0, 2]
+        py = ey[i] + K[1, 2]
+        pxc = min(max(px, 0.0), w - 1 - 1e-6)
+        pyc = min(max(py, 0.0), h - 1 - 1e-6)
+        x0 = int(math.floor(pxc))
+        y0 = int(math.floor(pyc))
+        ax = pxc - x0
+        ay = pyc - y0
+        x1 = min(x0 + 1, w - 1)
+        y1 = min(y0 + 1, h - 1)
+        v00 = field[y0, x0]
+        dx = field[y0, x1] - v00
+        dy = field[y1, x0] - v00
+        dxy = field[y1, x1] - field[y0, x1] - dy
+        x[i] = v00 + ax * dx + ay * (dy + ax * dxy)
+        gx[i] = (dx + ay * dxy) if px == pxc else 0.0
+        gy[i] = (dy + ax * dxy) if py == pyc else 0.0
+    d = _best_offset_call(x, inside, outside, reach, step) if free_offset else 0.0
+    b2 = reach * reach
+    f = 0.0
+    for i in range(n):
+        r = x[i] - d
+        u = max(r - inside, 0.0) + min(r + outside, 0.0)
+        e = math.exp(-u * u / b2)
+        f -= b2 * (1.0 - e)
+        dc = 2.0 * u * e
+        dfx = -dc * gx[i]
+        dfy = -dc * gy[i]
+        gX[i, 0] = dfx * (K[0, 0] * iz[i])
+        gX[i, 1] = (dfx * K[0, 1] + dfy * K[1, 1]) * iz[i]
+        gX[i, 2] = -(dfx * ex[i] + dfy * ey[i]) * iz[i]
+    return f
+
+
+outline_sums_kernel = _compile(_outline_sums_py)
+
+
 _warm = False
 
 
@@ -512,4 +634,7 @@ def warm_up_kernels() -> None:
     )  # fmt: skip
     exp_sums_kernel(np.zeros((1, 64), f32), -40.0, 40.0, 3, np.zeros(1, f32),
                     np.zeros((1, 1), f32), 0)  # fmt: skip
+    best_offset_kernel(np.zeros(2), 1.0, 0.5, 3.0, 0.5)
+    outline_sums_kernel(np.ones((2, 3)), np.eye(3), np.zeros((4, 4)), True, 1.0, 0.5, 3.0, 0.5,
+                        np.zeros((2, 3)))  # fmt: skip
     _warm = True

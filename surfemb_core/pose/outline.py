@@ -30,12 +30,16 @@ uniform guess: an occluder's or confident noise's queries) are left out, as for 
 term (``refine._trusted``): where an occluder hides the outline, the mask's outline is the
 occluder's edge, not the object's.
 
-Off by default (``EstimatorConfig.refine_outline`` = ``refine_outline_explore`` = 0): the term
-trusts the mask's outline to a pixel. On the benchmark's rendered masks it takes the thin plate
-from 0.85 to 0.93 and the symmetric can from 0.90 to 0.99, but with the mask 2 px too loose or
-too tight (``benchmarks.estimator`` conditions ``mask_dilated_2px`` / ``mask_eroded_2px``) the
-sharp mug falls from 0.90-1.00 to 0.50-0.70 (docs/python_api.md, "fourth session"). Use it
-where the mask is exact to a pixel (rendered, or cut from a depth image).
+A mask head is often a pixel or two too loose or too tight all round, and a term that trusts
+the mask's outline to a pixel then drags the pose nearer or farther (with the mask 2 px off,
+the sharp mug's recall fell from 0.99-1.00 to 0.53-0.56). So by default the cost is that of
+the distances less the uniform offset that fits them best (``free_offset``,
+:func:`best_offset`): what it keeps is the outline's shape. A depth error scales the projected
+outline about its centre, which no uniform offset matches unless the outline is a circle; a
+shift or a tilt is not an offset either. With it (fifth 2026-12-24 session, 80 crops per
+condition, weights 3 in the polish and 0.3 in the exploration rounds) the thin plate rose from
+0.85 to 0.94, the symmetric can from 0.90 to 0.975, and the 2 px mask errors kept 1.00
+(docs/python_api.md).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ import numpy as np
 import scipy.ndimage
 import torch
 
+from surfemb_core.pose.kernels import best_offset_kernel, outline_sums_kernel
 from surfemb_core.pose.silhouette import PerPointTerm, _bilinear
 
 # dead zone of the outline distance, pixels: an outline point up to this far inside the mask's
@@ -56,6 +61,11 @@ OUTSIDE_PX = 0.5
 # scale of the Welsch cost beyond the dead zone, pixels: the pull peaks this far / sqrt(2)
 # beyond the dead zone and fades for points several times farther off
 REACH_PX = 3.0
+# grid step of the free offset's search before Newton's method (best_offset), pixels: finds the
+# basin (the cost's features are the 1.5 px dead zone and the 3 px Welsch scale); measured
+# against a 0.005 px grid on 300 random sets: 1 of 300 ends in a local minimum (0 at 0.5 px,
+# three times slower)
+OFFSET_GRID_PX = 1.0
 # the distance of every pixel when the mask has no outline (all object or all background):
 # far enough that the cost is flat, finite so that its gradient is 0, not NaN
 FAR_PX = 1e6
@@ -94,6 +104,56 @@ def outline_cost(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return b2 * (1.0 - e), 2.0 * u * e
 
 
+def best_offset(x: np.ndarray, step: float | None = None, use_kernel: bool = True) -> float:
+    """The mask offset ``delta`` (pixels) that minimises ``sum outline_cost(x - delta)``: the
+    outline points' fit to a mask uniformly too loose (``delta > 0``) or too tight.
+
+    Because the term's cost is this minimum, its gradient in the pose is that of the cost at
+    the fixed minimiser (the envelope theorem): :meth:`OutlineTerm.sums` needs no derivative of
+    ``delta``, but the minimiser must be exact, or BFGS's line search sees the cost jump.
+    A grid of ``step`` pixels within ``2 REACH_PX`` of the median distance (the Welsch cost of
+    points farther off is nearly flat), then Newton's method on the derivative, kept in the
+    bracket round the best node by bisection, to machine precision.
+
+    Args:
+        x: (n,) outline distances, pixels, positive inside the mask.
+        step: grid step, pixels (default ``OFFSET_GRID_PX``).
+        use_kernel: run the compiled kernel (``kernels.best_offset_kernel``, about 40 times
+            faster) where Numba is present; False: this NumPy code, its reference.
+    """
+    if x.size == 0:
+        return 0.0
+    step = OFFSET_GRID_PX if step is None else step
+    if use_kernel and best_offset_kernel is not None:
+        return float(best_offset_kernel(
+            np.ascontiguousarray(x, dtype=np.float64), INSIDE_PX, OUTSIDE_PX, REACH_PX, step
+        ))  # fmt: skip
+    med = float(np.median(x))
+    lo, hi = med - 2.0 * REACH_PX, med + 2.0 * REACH_PX
+    n = max(2, int(np.ceil((hi - lo) / step)) + 1)
+    grid = np.linspace(lo, hi, n)
+    i = int(np.argmin(outline_cost(x[:, None] - grid[None, :])[0].sum(axis=0)))
+    a, b, d = grid[max(i - 1, 0)], grid[min(i + 1, n - 1)], grid[i]
+    b2 = REACH_PX**2
+    for _ in range(60):
+        r = x - d
+        u = np.maximum(r - INSIDE_PX, 0.0) + np.minimum(r + OUTSIDE_PX, 0.0)
+        e = np.exp(-(u * u) / b2)
+        g1 = -float((2.0 * u * e).sum())  # d/d delta of the total cost
+        g2 = float((2.0 * e * (1.0 - 2.0 * u * u / b2) * (u != 0)).sum())
+        if g1 > 0:
+            b = d
+        else:
+            a = d
+        nd = d - g1 / g2 if g2 > 0 else 0.5 * (a + b)
+        if not a < nd < b:
+            nd = 0.5 * (a + b)
+        if abs(nd - d) <= 1e-12 * max(1.0, abs(d)) or b - a <= 1e-12:
+            return float(nd)
+        d = nd
+    return float(d)
+
+
 @dataclass(frozen=True)
 class OutlineTerm(PerPointTerm):
     """Fixed data of the outline term of one refinement.
@@ -107,6 +167,9 @@ class OutlineTerm(PerPointTerm):
         n_points: the outline points found at the start, trusted or not (so an outline half
             hidden by an occluder weighs half).
         index: (n,) rows of the outline points in the arrays :func:`outline_term` was given.
+        free_offset: the cost is that of the distances less the uniform mask offset that
+            minimises it (:func:`best_offset`; ``EstimatorConfig.refine_outline_free_offset``),
+            instead of the distances themselves.
     """
 
     y: np.ndarray
@@ -114,23 +177,38 @@ class OutlineTerm(PerPointTerm):
     weight: float
     n_points: int
     index: np.ndarray | None = None
+    free_offset: bool = True
 
-    def sums(self, X: np.ndarray, K: np.ndarray) -> tuple[float, np.ndarray]:
+    def sums(
+        self, X: np.ndarray, K: np.ndarray, use_kernel: bool = True
+    ) -> tuple[float, np.ndarray]:
         """Minus the sum of the costs at camera-frame positions ``X`` and its gradient.
 
         Args:
             X: (n, 3) float64 outline points in the camera frame, mm.
             K: (3, 3) crop intrinsics.
+            use_kernel: run the compiled kernel (``kernels.outline_sums_kernel``) where Numba
+                is present; False: the NumPy code below, its reference.
 
         Returns:
             f: ``-sum cost`` (<= 0; it is added to the log-likelihood like the silhouette
                 term's log-probabilities).
             gX: (n, 3) float64 ``df / dX``.
         """
+        if use_kernel and outline_sums_kernel is not None:
+            gX = np.empty((len(X), 3))
+            f = outline_sums_kernel(
+                np.ascontiguousarray(X, dtype=np.float64), np.asarray(K, dtype=np.float64),
+                self.field, bool(self.free_offset), INSIDE_PX, OUTSIDE_PX, REACH_PX,
+                OFFSET_GRID_PX, gX,
+            )  # fmt: skip
+            return float(f), gX
         iz = 1.0 / np.maximum(X[:, 2], 1e-6)
         ex = (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) * iz
         ey = (K[1, 1] * iz) * X[:, 1]
         x, gx, gy = _bilinear(self.field, ex + K[0, 2], ey + K[1, 2])
+        if self.free_offset:
+            x = x - best_offset(x)
         cost, dcost = outline_cost(x)
         dfx, dfy = -dcost * gx, -dcost * gy
         gX = np.empty_like(X)
@@ -147,6 +225,7 @@ def outline_term(
     field: np.ndarray,
     weight: float,
     valid: torch.Tensor | None = None,
+    free_offset: bool = True,
 ) -> OutlineTerm | None:
     """The outline term of a refinement, from the front-facing surface points at its start.
 
@@ -164,6 +243,7 @@ def outline_term(
         weight: ``EstimatorConfig.refine_outline``.
         valid: optional (H, W) bool; outline points on pixels where it is False (outside the
             camera image) are left out: the mask says nothing there.
+        free_offset: ``OutlineTerm.free_offset``.
 
     Returns:
         The term, or None when no outline point lies in the crop.
@@ -200,10 +280,11 @@ def outline_term(
         weight=float(weight),
         n_points=int(sel.size),
         index=sel,
+        free_offset=bool(free_offset),
     )
 
 
 __all__ = [
-    "INSIDE_PX", "OUTSIDE_PX", "REACH_PX", "OutlineTerm", "outline_cost", "outline_distance",
-    "outline_term",
+    "INSIDE_PX", "OFFSET_GRID_PX", "OUTSIDE_PX", "REACH_PX", "OutlineTerm", "best_offset",
+    "outline_cost", "outline_distance", "outline_term",
 ]  # fmt: skip

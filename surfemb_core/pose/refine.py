@@ -614,6 +614,7 @@ def refine_pose(
     image_box: tuple[int, int, int, int] | None = None,
     outline: float = 0.0,
     outline_field: np.ndarray | None = None,
+    outline_free_offset: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -659,6 +660,8 @@ def refine_pose(
             log-likelihoods are the correspondence part alone.
         outline_field: optional precomputed ``outline.outline_distance(mask_logits)`` (H, W)
             (shared by the refinements of a crop).
+        outline_free_offset: the outline term fits a uniform mask offset
+            (``EstimatorConfig.refine_outline_free_offset``).
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_explore_rounds``).
@@ -733,7 +736,9 @@ def refine_pose(
         t0t = torch.from_numpy(np.asarray(t0)).to(points.device, points.dtype)
         cam_all = points @ R0t.T + t0t
         front = (((normals @ R0t.T) * cam_all).sum(dim=1) < 0).nonzero()[:, 0]
-        oterm = outline_term(cam_all[front], centroid, K, outline_field, outline, valid)
+        oterm = outline_term(
+            cam_all[front], centroid, K, outline_field, outline, valid, outline_free_offset
+        )
         if oterm is not None:
             oterm = _trusted(oterm, prob, keys[front])
         if oterm is not None:

@@ -280,31 +280,34 @@ def test_top_k_refinement_records_candidates(mug):
 
 
 def test_every_refinement_gets_the_outline_term(mug, monkeypatch):
-    """With the outline term on, the exploration rounds get ``refine_outline_explore`` and the
-    polish ``refine_outline``, with the crop's outline-distance field (one array, shared); the
-    default (both 0) leaves it off."""
+    """The exploration rounds get ``refine_outline_explore`` and the polish ``refine_outline``
+    (on by default), with the crop's outline-distance field (one array, shared) and the free
+    mask offset; both weights 0 leave the term off and compute no field."""
     import surfemb_core.pose.estimator as estimator_module
     from surfemb_core.pose.outline import outline_distance
 
-    calls = []
+    calls, offsets = [], []
     real = estimator_module.refine_pose
 
     def spy(*args, **kw):
         calls.append((kw.get("outline"), kw.get("outline_field")))
+        offsets.append(kw.get("outline_free_offset"))
         return real(*args, **kw)
 
     monkeypatch.setattr(estimator_module, "refine_pose", spy)
     c = mug.crop(np.random.default_rng(5))
-    cfg = dataclasses.replace(FAST, refine_explore_rounds=2, refine_outline=3.0,
-                              refine_outline_explore=0.3)  # fmt: skip
+    cfg = dataclasses.replace(FAST, refine_explore_rounds=2)
+    assert (cfg.refine_outline, cfg.refine_outline_explore) == (3.0, 0.3)
+    assert cfg.refine_outline_free_offset
     PoseEstimator(cfg).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
     assert [w for w, _ in calls] == [cfg.refine_outline_explore] * 2 + [cfg.refine_outline]
+    assert offsets == [True] * 3
     fields = [f for _, f in calls]
     assert all(f is fields[0] for f in fields)
     np.testing.assert_array_equal(fields[0], outline_distance(c.obs.mask_logits))
     calls.clear()
-    off = dataclasses.replace(FAST, refine_explore_rounds=2)
-    assert off.refine_outline == off.refine_outline_explore == 0.0
+    off = dataclasses.replace(FAST, refine_explore_rounds=2, refine_outline=0.0,
+                              refine_outline_explore=0.0)  # fmt: skip
     PoseEstimator(off).estimate(c.obs, mug.surface, torch.Generator().manual_seed(0))
     assert calls and all(w == 0.0 and f is None for w, f in calls)
 

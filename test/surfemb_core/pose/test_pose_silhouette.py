@@ -139,7 +139,8 @@ def test_refinement_objective_with_both_mask_terms_matches_finite_differences():
     y = X - np.array([0.0, 0.0, 400.0])
     sil = SilhouetteTerm(y, n2, _disk_logits(15.0), 2.0, 50)
     mask13 = np.where(_disk_logits(13.0) > 0, 6.0, -6.0)  # the ring lies 2 px outside it
-    out = OutlineTerm(y, outline_distance(mask13), 3.0, 40)
+    # trusting the mask (a free offset would absorb a ring uniformly 2 px out)
+    out = OutlineTerm(y, outline_distance(mask13), 3.0, 40, free_offset=False)
     both = _with_silhouette(prob, [sil, out])
     f0 = prob.objective(THETA)[0]
     f_sil = _with_silhouette(prob, sil)(THETA)[0]

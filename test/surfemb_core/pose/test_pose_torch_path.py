@@ -22,19 +22,27 @@ from surfemb_core.geometry.pose import Pose
 from surfemb_core.geometry.rotations import rotation_angle
 from surfemb_core.objects.model import load_bop_models
 from surfemb_core.objects.sampling import even_surface_samples
-from surfemb_core.pose import EstimatorConfig, PoseEstimator, distributions, refine, scoring
+from surfemb_core.pose import (
+    EstimatorConfig,
+    PoseEstimator,
+    distributions,
+    outline,
+    refine,
+    scoring,
+)
 from surfemb_core.pose.estimator import crop_generators
 from surfemb_core.pose.synthetic import fourier_key_fn, make_oracle_crop, oracle_surface
 
 ASSETS = Path(surfemb_core.__file__).parent / "assets" / "objects"
 # small enough for seconds, and every stage on: sampling in chunks with the stopping rule,
 # two candidates explored (so the re-scoring runs), the polish, the half-pixel outline
-# The outline term (surfemb_core.pose.outline, off by default) is the same NumPy code on both
+# The outline term (surfemb_core.pose.outline, on by default) is the same NumPy code on both
 # paths; with it on, BFGS's endpoint on a failed line search turns the float32 / float64
 # differences of the correspondence objective into up to 1.4 deg, so the paths are compared
 # without it, and test_torch_path_with_the_outline_term_stays_on_target runs it on torch.
 CFG = EstimatorConfig(n_samples=1_200, max_scored=150, refine_max_iter=40, refine_top_k=2,
-                      refine_explore_iter=20, refine_max_points=3_000)  # fmt: skip
+                      refine_explore_iter=20, refine_max_points=3_000, refine_outline=0.0,
+                      refine_outline_explore=0.0)  # fmt: skip
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -78,6 +86,7 @@ def torch_path(monkeypatch):
         (distributions, "exp_sums_kernel"), (distributions, "sample_in_blocks_kernel"),
         (refine, "visible_points_kernel"), (refine, "refine_sums"),
         (scoring, "zbuffer_indices_kernel"), (scoring, "corr_scores_kernel"),
+        (outline, "best_offset_kernel"), (outline, "outline_sums_kernel"),
     ):  # fmt: skip
         monkeypatch.setattr(module, name, None)
     post_init = refine.RefineProblem.__post_init__
