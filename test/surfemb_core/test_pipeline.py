@@ -261,8 +261,13 @@ def _covariance_contrast(frame, calls, half_pixel: bool) -> None:
     from surfemb_core.pose import uncertainty
 
     cfg = PipelineConfig(crop_res=64, top_k=0, covariance=True)
-    # one refinement (no exploration rounds): the covariance is compared at comparable poses
-    est = replace(CHEAP, refine_explore_rounds=0, refine_half_pixel_outline=half_pixel)
+    # one refinement (no exploration rounds): the covariance is compared at comparable poses;
+    # without the outline term (on by default since the fifth 2026-12-24 session), so that both
+    # oracles' poses are the optimum of the correspondence likelihood whose curvature the
+    # covariance is (with it one instance's rotation trace came out 1.2x as large for the
+    # blurred oracle, not more than twice)
+    est = replace(CHEAP, refine_explore_rounds=0, refine_half_pixel_outline=half_pixel,
+                  refine_outline=0.0, refine_outline_explore=0.0)  # fmt: skip
     params = PipelineParams(pipeline=cfg, estimator=est)
     kw = dict(truth=TRUTH, n_surface_samples=1500, n_render_points=15000)
     runs = []
