@@ -116,6 +116,10 @@ CONDITIONS: dict[str, dict] = {
     # pixel (``refine_outline``) fails here
     "mask_dilated_2px": dict(obj="mug", crop=dict(query_scale=20.0, mask_offset_px=2.0)),
     "mask_eroded_2px": dict(obj="mug", crop=dict(query_scale=20.0, mask_offset_px=-2.0)),
+    # appended (fifth 2026-12-24 session): a blob of a mask, as a weak mask head predicts (the
+    # handle, thinner than 6 px in some views, gone, its hole and the concavities filled): an
+    # error that no uniform offset of the outline absorbs
+    "mask_smoothed_3px": dict(obj="mug", crop=dict(query_scale=20.0, mask_smooth_px=3.0)),
 }
 
 

@@ -109,6 +109,29 @@ def point_render(
     return img, mask, depth
 
 
+def smooth_mask(mask: np.ndarray, radius: float) -> np.ndarray:
+    """``mask`` opened, then closed, by a disk of ``radius`` pixels (the pixel centres within
+    it; Euclidean distance transforms, the outside of the array neither object nor
+    background).
+
+    Args:
+        mask: (H, W) bool.
+        radius: disk radius, pixels (> 0).
+
+    Returns:
+        (H, W) bool.
+    """
+    edt = scipy.ndimage.distance_transform_edt
+
+    def erode(m):
+        return edt(m) > radius if (~m).any() else m.copy()
+
+    def dilate(m):
+        return edt(~m) <= radius if m.any() else m.copy()
+
+    return erode(dilate(dilate(erode(mask))))
+
+
 def make_oracle_crop(
     rng: np.random.Generator,
     points: np.ndarray,
@@ -133,6 +156,7 @@ def make_oracle_crop(
     band_visible: bool = False,
     mask_blur: float = 0.0,
     mask_offset_px: float = 0.0,
+    mask_smooth_px: float = 0.0,
 ) -> OracleCrop:
     """Render an object at a random pose into a crop and build oracle network outputs.
 
@@ -178,6 +202,11 @@ def make_oracle_crop(
             the silhouette's pixels farther than ``-mask_offset_px`` from the background
             (eroded). Applied before ``band_visible``, truncation and the blur; the queries
             and ``OracleCrop.mask`` keep the true silhouette.
+        mask_smooth_px: the mask a blob, as a weak mask head predicts: opened, then closed,
+            by a disk of this radius (pixels, Euclidean between pixel centres), so that parts
+            thinner than twice the radius (a mug's handle seen edge-on) vanish and gaps and
+            holes narrower than that (the handle's hole) fill. Applied after
+            ``mask_offset_px``; the queries and ``OracleCrop.mask`` keep the true silhouette.
 
     Returns:
         An ``OracleCrop``.
@@ -226,6 +255,8 @@ def make_oracle_crop(
         seen = scipy.ndimage.distance_transform_edt(~mask) <= mask_offset_px
     elif mask_offset_px < 0:
         seen = scipy.ndimage.distance_transform_edt(mask) > -mask_offset_px
+    if mask_smooth_px > 0:
+        seen = smooth_mask(seen, mask_smooth_px)
     if band > 0 and band_visible and mask.any():
         seen[y0 : y0 + hgt] = False
     mask_logits = np.where(seen, mask_logit, -mask_logit).astype(np.float32)

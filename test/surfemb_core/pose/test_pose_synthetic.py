@@ -94,3 +94,30 @@ def test_mask_offset_dilates_or_erodes_by_euclidean_distance(mug_samples, offset
         want = d <= offset if offset > 0 else d > -offset
         assert got[y, x] == want, (y, x, d)
     assert (got.sum() > m.sum()) == (offset > 0)
+
+
+def test_mask_smoothing_is_an_opening_then_a_closing_by_a_disk(mug_samples):
+    """``smooth_mask`` equals SciPy's binary opening then closing with a disk (pixel centres
+    within the radius) on a shape with a thin bar, a narrow notch and a hole, away from the
+    border; ``mask_smooth_px`` applies it to the mask logits alone."""
+    import scipy.ndimage
+
+    from surfemb_core.pose.synthetic import smooth_mask
+
+    yy, xx = np.mgrid[0:64, 0:64]
+    m = np.hypot(yy - 32, xx - 28) <= 14
+    m[30:33, 40:56] = True  # a bar 3 px thick: opened away
+    m[31:33, 14:24] = False  # a notch 2 px wide: closed
+    m[20:22, 26:28] = False  # a hole: filled
+    yd, xd = np.mgrid[-3:4, -3:4]
+    disk = np.hypot(yd, xd) <= 3.0
+    want = scipy.ndimage.binary_closing(scipy.ndimage.binary_opening(m, disk), disk)
+    got = smooth_mask(m, 3.0)
+    np.testing.assert_array_equal(got, want)
+    assert not got[31, 50] and got[31, 18] and got[21, 27]
+    assert not smooth_mask(np.zeros((8, 8), bool), 3.0).any()
+    exact = _crop(mug_samples, band=0.0)
+    smooth = _crop(mug_samples, band=0.0, mask_smooth_px=3.0)
+    np.testing.assert_array_equal(exact.obs.queries, smooth.obs.queries)
+    np.testing.assert_array_equal(exact.mask, smooth.mask)
+    np.testing.assert_array_equal(smooth.obs.mask_logits > 0, smooth_mask(exact.mask, 3.0))
