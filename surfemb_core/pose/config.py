@@ -132,10 +132,11 @@ class EstimatorConfig:
             cover the mask. On by default since the fifth 2026-12-24 session (3.0 here,
             ``refine_outline_explore`` 0.3), measured on 80 crops per condition (seeds 0 / 1
             with 10, 2 / 3 with 30) against the objective without it: the thin plate 0.85 ->
-            0.94, the symmetric can 0.90 -> 0.975 (its median MSPD 0.94 -> 0.81 px), the
+            0.925, the symmetric can 0.90 -> 0.975 (its median MSPD 0.94 -> 0.79 px), the
             masks 2 px too loose / tight 0.99 / 1.00 -> 1.00 / 1.00, truncated, the
-            confident mask and the held-out mix +1 each, the others equal (net +21 -4 of
-            1,200 crops). 0: off (the authors' objective).
+            confident mask and the held-out mix +1 each, the 36 px object +4 -2, the real
+            occluder +1 -2, the others equal (net +23 -6 of 1,200 crops); about 1.2x the
+            time per crop (paired). 0: off (the authors' objective).
         refine_outline_explore: weight of the outline term in the exploration rounds
             (``refine_explore_rounds``), which find the basin from a hypothesis: weak there, so
             that the correspondences lead. Measured (fourth 2026-12-24 session, without the
@@ -153,7 +154,7 @@ class EstimatorConfig:
             recall is 0.56 / 0.53 without the free offset and 1.00 / 1.00 with it. The
             depth cue that remains is the outline's shape (a depth error scales the outline,
             which a uniform offset only matches for a circle); on exact masks the plate and
-            the can keep what the term gained (0.93 / 0.99 trusting the mask, 0.94 / 0.975
+            the can keep what the term gained (0.925 / 0.99 trusting the mask, 0.925 / 0.975
             with the free offset). False: trust the mask's outline (rendered masks, masks
             cut from depth).
         refine_half_pixel_outline: the refinement image has nodes at every half pixel, and

@@ -38,7 +38,7 @@ the distances less the uniform offset that fits them best (``free_offset``,
 outline about its centre, which no uniform offset matches unless the outline is a circle; a
 shift or a tilt is not an offset either. With it (fifth 2026-12-24 session, 80 crops per
 condition, weights 3 in the polish and 0.3 in the exploration rounds) the thin plate rose from
-0.85 to 0.94, the symmetric can from 0.90 to 0.975, and the 2 px mask errors kept 1.00
+0.85 to 0.925, the symmetric can from 0.90 to 0.975, and the 2 px mask errors kept 1.00
 (docs/python_api.md).
 """
 
