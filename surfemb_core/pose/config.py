@@ -119,8 +119,9 @@ class EstimatorConfig:
             points on the outline of their own projection (one per outline pixel, chosen at
             the start of each refinement) are charged by their distance from the mask's
             outline, less the uniform mask offset that fits them best
-            (``refine_outline_free_offset``), beyond a dead zone of 1 px inside and 0.5 px
-            outside (what the pixel grid and the samples cannot resolve), with a Welsch cost
+            (``refine_outline_free_offset``), beyond a dead zone (0.25 px either side of that
+            offset; 1 px inside and 0.5 px outside the mask's outline when the term trusts
+            it: what the pixel grid and the samples cannot resolve), with a Welsch cost
             of scale 3 px that fades for points far off; outline points over implausible
             correspondences (an occluder's queries) are left out. The term is the weight
             times the mean cost over the outline points. Why: the correspondence objective
@@ -132,11 +133,12 @@ class EstimatorConfig:
             cover the mask. On by default since the fifth 2026-12-24 session (3.0 here,
             ``refine_outline_explore`` 0.3), measured on 80 crops per condition (seeds 0 / 1
             with 10, 2 / 3 with 30) against the objective without it: the thin plate 0.85 ->
-            0.925, the symmetric can 0.90 -> 0.975 (its median MSPD 0.94 -> 0.79 px), the
-            masks 2 px too loose / tight 0.99 / 1.00 -> 1.00 / 1.00, truncated, the
-            confident mask and the held-out mix +1 each, the 36 px object +4 -2, the real
-            occluder +1 -2, the others equal (net +23 -6 of 1,200 crops); about 1.2x the
-            time per crop (paired). 0: off (the authors' objective).
+            0.95 (its median MSPD 0.70 -> 0.39 px), the symmetric can 0.90 -> 0.99 (0.94 ->
+            0.70 px), the masks 2 px too loose / tight 0.99 / 1.00 -> 1.00 / 1.00, the 36 px
+            object +4, truncated, the confident mask and the held-out mix +1 each, the real
+            occluder +1 -2, the others equal (net +26 -4 of 1,200 crops), the median MSPD
+            lower on all 15 conditions; about 1.2x the time per crop (paired). 0: off (the
+            authors' objective).
         refine_outline_explore: weight of the outline term in the exploration rounds
             (``refine_explore_rounds``), which find the basin from a hypothesis: weak there, so
             that the correspondences lead. Measured (fourth 2026-12-24 session, without the
@@ -154,8 +156,9 @@ class EstimatorConfig:
             recall is 0.56 / 0.53 without the free offset and 1.00 / 1.00 with it. The
             depth cue that remains is the outline's shape (a depth error scales the outline,
             which a uniform offset only matches for a circle); on exact masks the plate and
-            the can keep what the term gained (0.925 / 0.99 trusting the mask, 0.925 / 0.975
-            with the free offset). False: trust the mask's outline (rendered masks, masks
+            the can gain more than trusting the mask did (0.925 / 0.99 trusting it, with its
+            1.5 px dead zone; 0.95 / 0.99 with the free offset and ``outline.FREE_DEAD_ZONE_PX``
+            round it). False: trust the mask's outline (rendered masks, masks
             cut from depth).
         refine_half_pixel_outline: the refinement image has nodes at every half pixel, and
             where a node lies between object and background pixels of the mask (probability

@@ -36,9 +36,11 @@ the sharp mug's recall fell from 0.99-1.00 to 0.53-0.56). So by default the cost
 the distances less the uniform offset that fits them best (``free_offset``,
 :func:`best_offset`): what it keeps is the outline's shape. A depth error scales the projected
 outline about its centre, which no uniform offset matches unless the outline is a circle; a
-shift or a tilt is not an offset either. With it (fifth 2026-12-24 session, 80 crops per
-condition, weights 3 in the polish and 0.3 in the exploration rounds) the thin plate rose from
-0.85 to 0.925, the symmetric can from 0.90 to 0.975, and the 2 px mask errors kept 1.00
+shift or a tilt is not an offset either. The offset absorbs the outline points' common bias
+(the outermost samples inside the true outline), so the dead zone round it is narrower,
+``FREE_DEAD_ZONE_PX`` either side. With it (fifth 2026-12-24 session, 80 crops per condition,
+weights 3 in the polish and 0.3 in the exploration rounds) the thin plate rose from 0.85 to
+0.95, the symmetric can from 0.90 to 0.99, and the 2 px mask errors kept 1.00
 (docs/python_api.md).
 """
 
@@ -58,6 +60,13 @@ from surfemb_core.pose.silhouette import PerPointTerm, _bilinear
 INSIDE_PX = 1.0
 # ... or this far outside it costs nothing
 OUTSIDE_PX = 0.5
+# half-width of the dead zone round the fitted offset when the offset is free
+# (``OutlineTerm.free_offset``), pixels: the offset absorbs the outline points' common bias (the
+# outermost samples lie up to a sample spacing inside the true outline), so only their spread
+# about it is left to ignore. Measured (fifth 2026-12-24 session, 80 crops each, against the
+# asymmetric 1.0 / 0.5 above): the plate 74 -> 76, the can 78 -> 79, the plate's median MSPD
+# 0.57 -> 0.39 px; 0 (no dead zone): the plate 76, the can 76
+FREE_DEAD_ZONE_PX = 0.25
 # scale of the Welsch cost beyond the dead zone, pixels: the pull peaks this far / sqrt(2)
 # beyond the dead zone and fades for points several times farther off
 REACH_PX = 3.0
@@ -95,18 +104,27 @@ def outline_distance(logits: torch.Tensor | np.ndarray) -> np.ndarray:
     return np.where(m, d_in - 0.5, 0.5 - d_out)
 
 
-def outline_cost(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def outline_cost(
+    x: np.ndarray, inside: float = INSIDE_PX, outside: float = OUTSIDE_PX
+) -> tuple[np.ndarray, np.ndarray]:
     """The term's cost of outline points at distances ``x`` (pixels, positive inside) and its
-    derivative: 0 in the dead zone, ``b^2 (1 - exp(-u^2 / b^2))`` beyond it."""
-    u = np.maximum(x - INSIDE_PX, 0.0) + np.minimum(x + OUTSIDE_PX, 0.0)
+    derivative: 0 in the dead zone ``[-outside, inside]``, ``b^2 (1 - exp(-u^2 / b^2))``
+    beyond it."""
+    u = np.maximum(x - inside, 0.0) + np.minimum(x + outside, 0.0)
     b2 = REACH_PX**2
     e = np.exp(-(u * u) / b2)
     return b2 * (1.0 - e), 2.0 * u * e
 
 
-def best_offset(x: np.ndarray, step: float | None = None, use_kernel: bool = True) -> float:
-    """The mask offset ``delta`` (pixels) that minimises ``sum outline_cost(x - delta)``: the
-    outline points' fit to a mask uniformly too loose (``delta > 0``) or too tight.
+def best_offset(
+    x: np.ndarray,
+    step: float | None = None,
+    use_kernel: bool = True,
+    half_width: float = FREE_DEAD_ZONE_PX,
+) -> float:
+    """The mask offset ``delta`` (pixels) that minimises ``sum outline_cost(x - delta)`` with
+    the dead zone ``[-half_width, half_width]``: the outline points' fit to a mask uniformly
+    too loose (``delta > 0``) or too tight.
 
     Because the term's cost is this minimum, its gradient in the pose is that of the cost at
     the fixed minimiser (the envelope theorem): :meth:`OutlineTerm.sums` needs no derivative of
@@ -118,26 +136,29 @@ def best_offset(x: np.ndarray, step: float | None = None, use_kernel: bool = Tru
     Args:
         x: (n,) outline distances, pixels, positive inside the mask.
         step: grid step, pixels (default ``OFFSET_GRID_PX``).
-        use_kernel: run the compiled kernel (``kernels.best_offset_kernel``, about 40 times
-            faster) where Numba is present; False: this NumPy code, its reference.
+        use_kernel: run the compiled kernel (``kernels.best_offset_kernel``) where Numba is
+            present; False: this NumPy code, its reference.
+        half_width: the dead zone's half-width, pixels (``FREE_DEAD_ZONE_PX``).
     """
     if x.size == 0:
         return 0.0
     step = OFFSET_GRID_PX if step is None else step
     if use_kernel and best_offset_kernel is not None:
         return float(best_offset_kernel(
-            np.ascontiguousarray(x, dtype=np.float64), INSIDE_PX, OUTSIDE_PX, REACH_PX, step
+            np.ascontiguousarray(x, dtype=np.float64), half_width, half_width, REACH_PX, step
         ))  # fmt: skip
     med = float(np.median(x))
     lo, hi = med - 2.0 * REACH_PX, med + 2.0 * REACH_PX
     n = max(2, int(np.ceil((hi - lo) / step)) + 1)
     grid = np.linspace(lo, hi, n)
-    i = int(np.argmin(outline_cost(x[:, None] - grid[None, :])[0].sum(axis=0)))
+    i = int(np.argmin(
+        outline_cost(x[:, None] - grid[None, :], half_width, half_width)[0].sum(axis=0)
+    ))  # fmt: skip
     a, b, d = grid[max(i - 1, 0)], grid[min(i + 1, n - 1)], grid[i]
     b2 = REACH_PX**2
     for _ in range(60):
         r = x - d
-        u = np.maximum(r - INSIDE_PX, 0.0) + np.minimum(r + OUTSIDE_PX, 0.0)
+        u = np.maximum(r - half_width, 0.0) + np.minimum(r + half_width, 0.0)
         e = np.exp(-(u * u) / b2)
         g1 = -float((2.0 * u * e).sum())  # d/d delta of the total cost
         g2 = float((2.0 * e * (1.0 - 2.0 * u * u / b2) * (u != 0)).sum())
@@ -179,6 +200,14 @@ class OutlineTerm(PerPointTerm):
     index: np.ndarray | None = None
     free_offset: bool = True
 
+    @property
+    def dead_zone(self) -> tuple[float, float]:
+        """(inside, outside) extent of the dead zone, pixels: ``INSIDE_PX`` / ``OUTSIDE_PX``
+        from the mask's outline, or ``FREE_DEAD_ZONE_PX`` either side of the fitted offset."""
+        if self.free_offset:
+            return FREE_DEAD_ZONE_PX, FREE_DEAD_ZONE_PX
+        return INSIDE_PX, OUTSIDE_PX
+
     def sums(
         self, X: np.ndarray, K: np.ndarray, use_kernel: bool = True
     ) -> tuple[float, np.ndarray]:
@@ -195,12 +224,13 @@ class OutlineTerm(PerPointTerm):
                 term's log-probabilities).
             gX: (n, 3) float64 ``df / dX``.
         """
+        inside, outside = self.dead_zone
         if use_kernel and outline_sums_kernel is not None:
             gX = np.empty((len(X), 3))
             f = outline_sums_kernel(
                 np.ascontiguousarray(X, dtype=np.float64), np.asarray(K, dtype=np.float64),
-                self.field, bool(self.free_offset), INSIDE_PX, OUTSIDE_PX, REACH_PX,
-                OFFSET_GRID_PX, gX,
+                self.field, bool(self.free_offset), inside, outside, REACH_PX, OFFSET_GRID_PX,
+                gX,
             )  # fmt: skip
             return float(f), gX
         iz = 1.0 / np.maximum(X[:, 2], 1e-6)
@@ -208,8 +238,8 @@ class OutlineTerm(PerPointTerm):
         ey = (K[1, 1] * iz) * X[:, 1]
         x, gx, gy = _bilinear(self.field, ex + K[0, 2], ey + K[1, 2])
         if self.free_offset:
-            x = x - best_offset(x)
-        cost, dcost = outline_cost(x)
+            x = x - best_offset(x, use_kernel=False, half_width=inside)
+        cost, dcost = outline_cost(x, inside, outside)
         dfx, dfy = -dcost * gx, -dcost * gy
         gX = np.empty_like(X)
         gX[:, 0] = dfx * (K[0, 0] * iz)
@@ -285,6 +315,7 @@ def outline_term(
 
 
 __all__ = [
-    "INSIDE_PX", "OFFSET_GRID_PX", "OUTSIDE_PX", "REACH_PX", "OutlineTerm", "best_offset",
+    "FREE_DEAD_ZONE_PX", "INSIDE_PX", "OFFSET_GRID_PX", "OUTSIDE_PX", "REACH_PX", "OutlineTerm",
+    "best_offset",
     "outline_cost", "outline_distance", "outline_term",
 ]  # fmt: skip

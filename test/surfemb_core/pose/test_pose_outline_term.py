@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from surfemb_core.pose.outline import (
+    FREE_DEAD_ZONE_PX,
     INSIDE_PX,
     OUTSIDE_PX,
     OutlineTerm,
@@ -60,8 +61,9 @@ def test_best_offset_minimises_the_cost_against_a_fine_grid():
             rng.normal(8.0, 2.0, rng.integers(0, 40)),  # a part of the outline far off
         ])  # fmt: skip
         d = best_offset(x)
-        best = outline_cost(x[:, None] - grid[None, :])[0].sum(axis=0).min()
-        assert outline_cost(x - d)[0].sum() <= best + 1e-9
+        hw = FREE_DEAD_ZONE_PX
+        best = outline_cost(x[:, None] - grid[None, :], hw, hw)[0].sum(axis=0).min()
+        assert outline_cost(x - d, hw, hw)[0].sum() <= best + 1e-9
     x = rng.normal(0.0, 0.5, 200)
     assert best_offset(x + 2.0) == pytest.approx(best_offset(x) + 2.0, abs=1e-9)
     assert best_offset(np.zeros(0)) == 0.0
@@ -132,8 +134,11 @@ def test_outline_term_picks_one_point_per_rim_pixel():
     assert np.all(np.abs(r - rim_px) < 1.5), (r.min(), r.max(), rim_px)
     pix = np.round(py).astype(int) * H + np.round(px).astype(int)
     assert len(np.unique(pix)) == term.n  # one point per outline pixel
-    # at the true pose the outline lies in the dead zone: the term is 0
-    assert term.sums(term.y, K)[0] == 0.0
+    # at the true pose the outline lies in the dead zone of the term that trusts the mask: 0;
+    # with the free offset the points' spread about it costs little (0.01 px^2 per point)
+    trusting = OutlineTerm(term.y, term.field, 1.0, term.n_points, free_offset=False)
+    assert trusting.sums(term.y, K)[0] == 0.0
+    assert -0.05 * term.n < term.sums(term.y, K)[0] <= 0.0
     # points outside the camera image (valid False) are left out
     valid = torch.ones(H, H, dtype=torch.bool)
     valid[:, 32:] = False
@@ -171,7 +176,7 @@ def test_outline_term_pulls_the_depth_back_when_the_correspondences_cannot(scale
         return out[1][2]
 
     assert refine(0.0) == pytest.approx(z * scale)
-    assert refine(1.0, free=True) == pytest.approx(z * scale, rel=1e-3)
+    assert refine(1.0, free=True) == pytest.approx(z * scale, rel=1e-2)
     z1 = refine(1.0)
     px_per_depth = rim_px / z  # outline motion (px) per mm of depth, about
     err_px = (z1 - z) * px_per_depth  # > 0: too far, the outline inside the mask's
