@@ -71,9 +71,9 @@ FREE_DEAD_ZONE_PX = 0.25
 # beyond the dead zone and fades for points several times farther off
 REACH_PX = 3.0
 # grid step of the free offset's search before Newton's method (best_offset), pixels: finds the
-# basin (the cost's features are the 1.5 px dead zone and the 3 px Welsch scale); measured
-# against a 0.005 px grid on 300 random sets: 1 of 300 ends in a local minimum (0 at 0.5 px,
-# three times slower)
+# basin (the cost's widest feature is the 3 px Welsch scale); measured against a 0.005 px grid
+# on 300 random sets with outliers: 1 of 300 ends in a local minimum, with the 1.5 px dead zone
+# (0 at 0.5 px, three times slower) and with the 0.5 px one
 OFFSET_GRID_PX = 1.0
 # the distance of every pixel when the mask has no outline (all object or all background):
 # far enough that the cost is flat, finite so that its gradient is 0, not NaN
@@ -316,6 +316,5 @@ def outline_term(
 
 __all__ = [
     "FREE_DEAD_ZONE_PX", "INSIDE_PX", "OFFSET_GRID_PX", "OUTSIDE_PX", "REACH_PX", "OutlineTerm",
-    "best_offset",
-    "outline_cost", "outline_distance", "outline_term",
+    "best_offset", "outline_cost", "outline_distance", "outline_term",
 ]  # fmt: skip
