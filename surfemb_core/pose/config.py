@@ -137,7 +137,7 @@ class EstimatorConfig:
             0.70 px), the masks 2 px too loose / tight 0.99 / 1.00 -> 1.00 / 1.00, the 36 px
             object +4, truncated, the confident mask and the held-out mix +1 each, the real
             occluder +1 -2, the others equal (net +26 -4 of 1,200 crops), the median MSPD
-            lower on all 15 conditions; about 1.2x the time per crop (paired). 0: off (the
+            lower on all 15 conditions; about 1.1x the time per crop (paired). 0: off (the
             authors' objective).
         refine_outline_explore: weight of the outline term in the exploration rounds
             (``refine_explore_rounds``), which find the basin from a hypothesis: weak there, so
