@@ -477,6 +477,29 @@ def _corr_scores_py(
 corr_scores_kernel = _compile(_corr_scores_py)
 
 
+def _newton_in_bracket_py(
+    d: float, g1: float, g2: float, a: float, b: float
+) -> tuple[float, float, float, bool]:
+    """One step of a minimisation in one variable by Newton's method kept in a bracket
+    (``best_offset``'s, shared by the kernel and its NumPy reference): the bracket ``[a, b]``
+    shrunk to the side of the minimum that the derivative ``g1`` at ``d`` points to, then the
+    Newton step ``-g1 / g2``, or the bisection where the curvature ``g2`` is not positive or the
+    step leaves the bracket. Returns ``(a, b, next d, converged)``."""
+    if g1 > 0:
+        b = d
+    else:
+        a = d
+    nd = d - g1 / g2 if g2 > 0 else 0.5 * (a + b)
+    if not a < nd < b:
+        nd = 0.5 * (a + b)
+    return a, b, nd, abs(nd - d) <= 1e-12 * max(1.0, abs(d)) or b - a <= 1e-12
+
+
+_newton_kernel = _compile(_newton_in_bracket_py)
+# what _best_offset_py calls: compiled where Numba is, so that it compiles with it
+_newton_in_bracket = _newton_kernel if _newton_kernel is not None else _newton_in_bracket_py
+
+
 def _best_offset_py(
     x: np.ndarray, inside: float, outside: float, reach: float, step: float
 ) -> float:
@@ -513,14 +536,8 @@ def _best_offset_py(
                 e = math.exp(-u * u / b2)
                 g1 -= 2.0 * u * e
                 g2 += 2.0 * e * (1.0 - 2.0 * u * u / b2)
-        if g1 > 0:
-            b = d
-        else:
-            a = d
-        nd = d - g1 / g2 if g2 > 0 else 0.5 * (a + b)
-        if not a < nd < b:
-            nd = 0.5 * (a + b)
-        if abs(nd - d) <= 1e-12 * max(1.0, abs(d)) or b - a <= 1e-12:
+        a, b, nd, done = _newton_in_bracket(d, g1, g2, a, b)
+        if done:
             return nd
         d = nd
     return d

@@ -52,7 +52,11 @@ import numpy as np
 import scipy.ndimage
 import torch
 
-from surfemb_core.pose.kernels import best_offset_kernel, outline_sums_kernel
+from surfemb_core.pose.kernels import (
+    _newton_in_bracket_py,
+    best_offset_kernel,
+    outline_sums_kernel,
+)
 from surfemb_core.pose.silhouette import PerPointTerm, _bilinear
 
 # dead zone of the outline distance, pixels: an outline point up to this far inside the mask's
@@ -162,14 +166,8 @@ def best_offset(
         e = np.exp(-(u * u) / b2)
         g1 = -float((2.0 * u * e).sum())  # d/d delta of the total cost
         g2 = float((2.0 * e * (1.0 - 2.0 * u * u / b2) * (u != 0)).sum())
-        if g1 > 0:
-            b = d
-        else:
-            a = d
-        nd = d - g1 / g2 if g2 > 0 else 0.5 * (a + b)
-        if not a < nd < b:
-            nd = 0.5 * (a + b)
-        if abs(nd - d) <= 1e-12 * max(1.0, abs(d)) or b - a <= 1e-12:
+        a, b, nd, done = _newton_in_bracket_py(d, g1, g2, a, b)
+        if done:
             return float(nd)
         d = nd
     return float(d)
