@@ -54,6 +54,7 @@ ESTIMATOR_RANGES: dict[str, tuple] = {
     "refine_norm_stride": (1, 64),
     "refine_max_points": (1, 10_000_000),
     "refine_gtol": (1e-12, 1.0),
+    "refine_xtol_px": (0.0, 10.0),
     "refine_min_cos": (0.0, 0.999),
     "refine_silhouette": (0.0, 100.0),
     "refine_outline": (0.0, 100.0),

@@ -180,6 +180,29 @@ class EstimatorConfig:
             estimator builds it for the mask's box (plus 10 % of the crop side) only, 27 MB for
             a 150 px object and 5 MB at 36 px.
         refine_gtol: gradient tolerance of BFGS (objective is a mean log-likelihood in nats).
+            With ``refine_optimizer="bfgs"`` it is never what stops the refinement on the
+            benchmark: near the optimum the gradient of the bilinear objective stays 100-1000
+            times larger, and the step tolerance ``refine_xtol_px`` stops it.
+        refine_optimizer: what drives every refinement: ``"bfgs"`` (default since
+            2026-12-25): ``surfemb_core.pose.bfgs.minimize_bfgs``, BFGS with a backtracking
+            (Armijo) line search that doubles a step too short, stopped by
+            ``refine_xtol_px``; ``"scipy"``: ``scipy.optimize.minimize(method="BFGS")`` to
+            ``refine_gtol`` (the authors', and this estimator's before). Why: SciPy's Wolfe
+            line search failed on the kinks of the bilinear objective near its optimum, at
+            two to three evaluations per iteration, and every polish measured ended that way
+            ("desired error not necessarily achieved"). Measured (2026-12-25, seeds 0 / 1 with
+            10 crops, seed 2 with 30, on six conditions: the plate, the can, the real occluder,
+            the sharp mug, the 36 px object, the mask dilated 2 px): objective evaluations x
+            refinement points 0.41-0.53 x SciPy's; 296 against 294 crops of 300 within 0.1 d
+            (+4 -2); median MSPD 0.02-0.06 px higher on five (0.40 -> 0.42 px sharp, 0.62 ->
+            0.68 px the occluder), lower on the can. Paired time per crop on 20 crops of four
+            conditions: 0.62-0.70 x. The full benchmark's figures are in docs/python_api.md.
+        refine_xtol_px: with ``refine_optimizer="bfgs"``, a refinement stops once three
+            quasi-Newton steps in a row move the visible points' centroid (and a point at the
+            scale radius ``diameter / 2`` by the rotation) by less than this, in crop pixels.
+            0.01 (default), measured against 0.005 and 0.003 (same crops as above):
+            evaluations x points 0.48 / 0.65 / 0.78 x SciPy's, median MSPD within 0.04 px of
+            one another, recall 296 / 296 / 297 of 300.
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
         depth_iterations: applications of the depth rule (re-rendered at the adjusted pose).
@@ -274,6 +297,8 @@ class EstimatorConfig:
     refine_norm_stride: int = 2
     refine_max_points: int = 15_000
     refine_gtol: float = 1e-4
+    refine_optimizer: str = "bfgs"
+    refine_xtol_px: float = 0.01
     refine_outlier: float = 0.1
     refine_min_cos: float = 0.0
     refine_silhouette: float = 0.0
@@ -378,6 +403,10 @@ class EstimatorConfig:
             raise bad("refine_outlier", "must be in [0, 1)")
         if self.refine_gtol <= 0:
             raise bad("refine_gtol", "must be > 0")
+        if self.refine_optimizer not in ("bfgs", "scipy"):
+            raise bad("refine_optimizer", "must be 'bfgs' or 'scipy'")
+        if not self.refine_xtol_px >= 0:
+            raise bad("refine_xtol_px", "must be >= 0")
         if not 0 < self.depth_keep <= 1:
             raise bad("depth_keep", "must be in (0, 1]")
         dr = self.depth_range
@@ -407,7 +436,7 @@ class EstimatorConfig:
             score_all=True, hypothesis_keys=0, span_of_mask=False, small_object_window=False,
             refine_top_k=1, refine_explore_rounds=0, refine_outlier=0.0, refine_min_cos=0.0,
             refine_silhouette=0.0, refine_half_pixel_outline=False, refine_outline=0.0,
-            refine_outline_explore=0.0, stop_support=0,
+            refine_outline_explore=0.0, stop_support=0, refine_optimizer="scipy",
         )  # fmt: skip
         kw.update(overrides)
         return cls(**kw)

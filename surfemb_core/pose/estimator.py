@@ -980,6 +980,7 @@ class PoseEstimator:
                 half_pixel_outline=cfg.refine_half_pixel_outline, image_box=box,
                 outline=outline, outline_field=field,
                 outline_free_offset=cfg.refine_outline_free_offset,
+                optimizer=cfg.refine_optimizer, xtol_px=cfg.refine_xtol_px,
             )  # fmt: skip
             if out is None or not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))):
                 return None

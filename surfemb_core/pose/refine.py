@@ -7,7 +7,9 @@ half pixel, with the object's outline moved half a pixel out: :func:`half_pixel_
 pose is parametrised as a rotation ``omega`` (axis-angle, scaled by the object radius so that
 all six parameters are in mm) about the visible points' centroid and a translation offset. The
 gradient is analytic (bilinear interpolation x pinhole projection x SO(3) left Jacobian), so
-each BFGS step costs a few gathers; ``scipy.optimize.minimize(method="BFGS")`` drives it.
+each BFGS step costs a few gathers. ``bfgs.minimize_bfgs`` drives it by default (a
+backtracking line search and a step tolerance in pixels), ``scipy.optimize.minimize`` on
+request (``EstimatorConfig.refine_optimizer``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import scipy.optimize
 import scipy.special
 import torch
 
+from surfemb_core.pose.bfgs import minimize_bfgs
 from surfemb_core.pose.distributions import augment_keys, normalisers
 from surfemb_core.pose.kernels import refine_sums, visible_points_kernel
 from surfemb_core.pose.outline import OutlineTerm, outline_distance, outline_term
@@ -615,6 +618,8 @@ def refine_pose(
     outline: float = 0.0,
     outline_field: np.ndarray | None = None,
     outline_free_offset: bool = True,
+    optimizer: str = "bfgs",
+    xtol_px: float = 0.005,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
@@ -626,7 +631,8 @@ def refine_pose(
         diameter: object diameter, mm.
         max_iter, n_norm_keys, norm_stride, max_points, gtol, chunk_pixels, chunk_keys: see
             ``EstimatorConfig`` (``refine_*``, ``chunk_*``).
-        method: SciPy method (BFGS measured faster than L-BFGS-B here).
+        method: SciPy method when ``optimizer`` is ``"scipy"`` (BFGS measured faster than
+            L-BFGS-B here).
         precondition: seed BFGS's inverse Hessian with the inverse empirical Fisher (measured:
             no fewer iterations on oracle crops, so off by default).
         image: optional precomputed :func:`refinement_image` (shared by the refinements of a
@@ -662,6 +668,12 @@ def refine_pose(
             (shared by the refinements of a crop).
         outline_free_offset: the outline term fits a uniform mask offset
             (``EstimatorConfig.refine_outline_free_offset``).
+        optimizer: ``"bfgs"``: :func:`surfemb_core.pose.bfgs.minimize_bfgs`, stopped once
+            three steps in a row move the centroid by less than ``xtol_px`` pixels (a
+            rotation step is counted at the scale radius, ``diameter / 2``); ``"scipy"``:
+            ``scipy.optimize.minimize(method=method)`` to ``gtol`` (the authors').
+            ``EstimatorConfig.refine_optimizer``.
+        xtol_px: see ``optimizer`` (``EstimatorConfig.refine_xtol_px``).
 
     The visible surface is selected at ``(R0, t0)``; calling this again from the result
     re-selects it (``EstimatorConfig.refine_explore_rounds``).
@@ -748,13 +760,14 @@ def refine_pose(
     f0, _ = prob.objective(theta0)
     g0 = f0 if not terms else objective(theta0)[0]
     options: dict = {"maxiter": max_iter, "gtol": gtol}
-    if hess_inv0 is not None and method == "BFGS":
+    bfgs_like = optimizer == "bfgs" or method == "BFGS"
+    if hess_inv0 is not None and bfgs_like:
         Hi = np.asarray(hess_inv0, dtype=np.float64)
         if Hi.shape == (6, 6) and np.all(np.isfinite(Hi)):
             Hi = 0.5 * (Hi + Hi.T)
             if np.linalg.eigvalsh(Hi).min() > 0:
                 options["hess_inv0"] = Hi
-    elif precondition and method == "BFGS":
+    elif precondition and bfgs_like:
         F = prob.fisher()
         F = 0.5 * (F + F.T) + 1e-3 * max(float(np.trace(F)) / 6.0, 1e-12) * np.eye(6)
         if np.all(np.isfinite(F)):
@@ -762,7 +775,20 @@ def refine_pose(
             Hi = 0.5 * (Hi + Hi.T)
             if np.linalg.eigvalsh(Hi).min() > 0:
                 options["hess_inv0"] = Hi
-    res = scipy.optimize.minimize(objective, theta0, jac=True, method=method, options=options)
+    if optimizer == "bfgs":
+        # theta is in mm (rotations scaled by the radius): one mm at the centroid's depth is
+        # fx / z pixels; the first steepest-descent step (no curvature estimate yet) is 1 px
+        px_per_mm = float(K[0, 0]) / max(float(centroid[2]), 1e-6)
+        res = minimize_bfgs(
+            objective, theta0, max_iter, gtol, xtol_px / px_per_mm, options.get("hess_inv0"),
+            first_step=1.0 / px_per_mm,
+        )  # fmt: skip
+    elif optimizer == "scipy":
+        res = scipy.optimize.minimize(
+            objective, theta0, jac=True, method=method, options=options
+        )  # fmt: skip
+    else:
+        raise ValueError(f"refine_pose: optimizer={optimizer!r}, expected 'bfgs' or 'scipy'")
     better = np.isfinite(res.fun) and res.fun <= g0
     theta = res.x if better else theta0
     R, t = prob.pose(theta, R0, t0)

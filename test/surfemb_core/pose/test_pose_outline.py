@@ -101,8 +101,10 @@ def test_refinement_on_a_window_equals_the_whole_crop(outline):
                            64, 4096, None if om is None else om[y0 : y1 + 1, x0 : x1 + 1])
     assert win.shape[0] < whole.shape[0]
     args = (R0, t0, q, points, normals, keys, K, 30.0)
+    # SciPy's BFGS: its trial points stay inside the window on this 22 x 26 crop, where the
+    # default optimiser's doubled trial steps read the window's border (outside the premise)
     kw = dict(n_norm_keys=400, norm_stride=2, max_points=400, gtol=1e-6, chunk_pixels=64,
-              chunk_keys=4096, outlier=0.1)  # fmt: skip
+              chunk_keys=4096, outlier=0.1, optimizer="scipy")  # fmt: skip
     a = refine_pose(*args, max_iter=10, image=whole, **kw)
     b = refine_pose(*args, max_iter=10, image=win, image_box=box, **kw)
     assert a is not None and b is not None
