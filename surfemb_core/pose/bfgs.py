@@ -17,6 +17,8 @@ This minimiser
   is overestimated (the depth of a symmetric can) is walked in a few evaluations;
 - updates the inverse Hessian only where the curvature condition ``s . y > 0`` holds;
 - on a failed line search forgets the inverse Hessian and tries steepest descent once more;
+- never tries a step longer than ``max_step``, nor a point farther than ``max_dist`` from
+  the start;
 - stops when ``patience`` quasi-Newton steps in a row are shorter than ``xtol`` (the
   refinement sets it from a fraction of a pixel) or a backtracked steepest-descent step is,
   when the gradient's largest component is below ``gtol``, when steepest descent cannot
@@ -28,6 +30,7 @@ Measured against SciPy's BFGS in the refinement (``EstimatorConfig.refine_optimi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -72,6 +75,8 @@ def minimize_bfgs(
     first_step: float = 1.0,
     patience: int = 3,
     expand: int = 4,
+    max_step: float = math.inf,
+    max_dist: float = math.inf,
 ) -> BFGSResult:
     """Minimise ``fun`` (value and gradient) from ``x0`` by BFGS.
 
@@ -91,11 +96,23 @@ def minimize_bfgs(
             ``xtol``.
         patience: see ``xtol``.
         expand: the most doublings of an accepted full step (0: none).
+        max_step: no trial step is longer than this (Euclidean norm): a quasi-Newton step
+            is cut to it before the line search, and a doubling that would pass it is not
+            tried. The refinement sets it from the object's size: an estimate of the
+            inverse Hessian that is huge along some direction (a tiny ``s . y``) must not
+            throw the pose off the crop, where every point reads the crop's border and the
+            objective is flat.
+        max_dist: no trial point lies farther than this from ``x0`` (Euclidean norm): one
+            that would counts as a failed trial, and the line search backtracks. The
+            refinement is local (the hypotheses are the global search); a pose that walks
+            off the crop, where the outline term's distances all read the crop's border and
+            its fitted offset absorbs them, must not be followed there.
 
     Returns:
         :class:`BFGSResult`.
     """
-    x = np.asarray(x0, dtype=np.float64).copy()
+    x0 = np.asarray(x0, dtype=np.float64)
+    x = x0.copy()
     n = x.shape[0]
     eye = np.eye(n)
     f, g = fun(x)
@@ -119,12 +136,19 @@ def minimize_bfgs(
         steepest = not learnt
         if steepest:
             p = p * (first_step / max(float(np.linalg.norm(p)), 1e-300))
+        p_norm = float(np.linalg.norm(p))
+        if p_norm > max_step:
+            p = p * (max_step / p_norm)
+            p_norm = max_step
         slope = float(g @ p)
         alpha, accepted = 1.0, False
         for _ in range(MAX_BACKTRACKS):
             x_new = x + alpha * p
-            f_new, g_new = fun(x_new)
-            nfev += 1
+            if float(np.linalg.norm(x_new - x0)) > max_dist:
+                f_new, g_new = math.inf, g  # beyond the ball: a failed trial, not evaluated
+            else:
+                f_new, g_new = fun(x_new)
+                nfev += 1
             if np.isfinite(f_new) and f_new <= f + ARMIJO_C1 * alpha * slope:
                 accepted = True
                 break
@@ -148,9 +172,11 @@ def minimize_bfgs(
         g_new = np.asarray(g_new, dtype=np.float64)
         if alpha == 1.0:
             for _ in range(expand):  # the full step was too short: double it
-                if not float(g_new @ p) < WOLFE_C2 * slope:
+                if not float(g_new @ p) < WOLFE_C2 * slope or 2.0 * alpha * p_norm > max_step:
                     break
                 x2 = x + 2.0 * alpha * p
+                if float(np.linalg.norm(x2 - x0)) > max_dist:
+                    break
                 f2, g2 = fun(x2)
                 nfev += 1
                 if not (np.isfinite(f2) and f2 < f_new):

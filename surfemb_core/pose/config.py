@@ -189,20 +189,18 @@ class EstimatorConfig:
             ``refine_xtol_px``; ``"scipy"``: ``scipy.optimize.minimize(method="BFGS")`` to
             ``refine_gtol`` (the authors', and this estimator's before). Why: SciPy's Wolfe
             line search failed on the kinks of the bilinear objective near its optimum, at
-            two to three evaluations per iteration, and every polish measured ended that way
-            ("desired error not necessarily achieved"). Measured (2026-12-25, seeds 0 / 1 with
-            10 crops, seed 2 with 30, on six conditions: the plate, the can, the real occluder,
-            the sharp mug, the 36 px object, the mask dilated 2 px): objective evaluations x
-            refinement points 0.41-0.53 x SciPy's; 296 against 294 crops of 300 within 0.1 d
-            (+4 -2); median MSPD 0.02-0.06 px higher on five (0.40 -> 0.42 px sharp, 0.62 ->
-            0.68 px the occluder), lower on the can. Paired time per crop on 20 crops of four
-            conditions: 0.62-0.70 x. The full benchmark's figures are in docs/python_api.md.
+            two to three evaluations per iteration; every polish traced ended that way.
+            Measured (2026-12-25, 80 crops per condition of the 16 benchmark conditions):
+            +3 -0 crops within 0.1 d of 1,280 (the plate 76 -> 77, the real occluder 78 ->
+            80), median MSPD within 0.05 px; the refinements' work (evaluations x points)
+            0.36 x SciPy's per crop; ``median_total_s`` 0.64 -> 0.49 s on seed 0.
+            docs/python_api.md has the figures.
         refine_xtol_px: with ``refine_optimizer="bfgs"``, a refinement stops once three
             quasi-Newton steps in a row move the visible points' centroid (and a point at the
             scale radius ``diameter / 2`` by the rotation) by less than this, in crop pixels.
-            0.01 (default), measured against 0.005 and 0.003 (same crops as above):
-            evaluations x points 0.48 / 0.65 / 0.78 x SciPy's, median MSPD within 0.04 px of
-            one another, recall 296 / 296 / 297 of 300.
+            0.01 (default) against 0.005 and 0.003 (300 crops of six conditions; the last
+            two with a first build that reset the count at a backtracked step): work 0.36 /
+            0.62 / 0.74 x SciPy's, recall 297 / 296 / 296, median MSPD within 0.05 px.
         depth_adjust: with a depth crop, shift the refined pose along its viewing ray (SPEC).
         depth_keep: keep pixels with at least this fraction of the maximum depth weight.
         depth_iterations: applications of the depth rule (re-rendered at the adjusted pose).

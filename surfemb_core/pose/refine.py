@@ -38,6 +38,19 @@ from surfemb_core.pose.silhouette import (
 
 logger = logging.getLogger(__name__)
 
+#: the longest trial step of the refinement's BFGS (``optimizer="bfgs"``), in object diameters
+#: (theta is in mm, a rotation counted at the radius): from a start 30 px off, a few steps;
+#: and a pose cannot be thrown off the crop by one step from an inverse-Hessian estimate
+#: gone huge along some direction (measured once in 400 crops of the can with an eroded mask:
+#: 26 diameters, where every point read the crop's border and the objective was flat)
+MAX_STEP_DIAMETERS = 0.25
+#: how far one refinement may take the pose from its start (``optimizer="bfgs"``), in object
+#: diameters: it is local, the hypotheses are the global search. Beyond the crop every
+#: outline point reads the crop's border, the outline term's fitted offset absorbs that
+#: uniform distance, and the objective falls as the pose walks away (measured once in 400
+#: crops of the plate with an eroded mask: 6.7 diameters)
+MAX_MOVE_DIAMETERS = 1.0
+
 # BFGS's Wolfe line search sometimes gives up near the optimum, where the objective is flat to
 # float precision; SciPy then warns and stops or takes its fallback step. The refinement keeps
 # the start if the result is worse (``refine_pose``), so the warning says nothing a user can act
@@ -48,26 +61,35 @@ warnings.filterwarnings(
 )  # fmt: skip
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+def _so3_series(w: np.ndarray, a: float, b: float) -> np.ndarray:
+    """``I + a [w]_x + b [w]_x^2`` (3, 3), in scalar arithmetic: these small matrices are
+    built at every evaluation of the refinement objective, where NumPy's per-call overhead
+    on 3 x 3 arrays (norm, skew, two products) cost about 20 us each."""
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array(
+        [
+            [1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
+            [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
+            [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)],
+        ]
+    )
 
 
 def rodrigues(w: np.ndarray) -> np.ndarray:
-    """Axis-angle (3,) -> rotation (3, 3)."""
-    th = float(np.linalg.norm(w))
-    W = _skew(w)
+    """Axis-angle (3,) -> rotation (3, 3): ``I + sin(t)/t W + (1 - cos(t))/t^2 W^2``."""
+    th = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2)
     if th < 1e-8:
-        return np.eye(3) + W + 0.5 * W @ W
-    return np.eye(3) + math.sin(th) / th * W + (1 - math.cos(th)) / th**2 * W @ W
+        return _so3_series(w, 1.0, 0.5)
+    return _so3_series(w, math.sin(th) / th, (1 - math.cos(th)) / th**2)
 
 
 def left_jacobian(w: np.ndarray) -> np.ndarray:
     """SO(3) left Jacobian: d(exp(w) y)/dw = -[exp(w) y]_x J_l(w)."""
-    th = float(np.linalg.norm(w))
-    W = _skew(w)
+    th = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2)
     if th < 1e-6:
-        return np.eye(3) + 0.5 * W + W @ W / 6.0
-    return np.eye(3) + (1 - math.cos(th)) / th**2 * W + (th - math.sin(th)) / th**3 * W @ W
+        return _so3_series(w, 0.5, 1.0 / 6.0)
+    return _so3_series(w, (1 - math.cos(th)) / th**2, (th - math.sin(th)) / th**3)
 
 
 @dataclass(frozen=True)
@@ -193,10 +215,15 @@ class RefineProblem:
         )
         return f, a, gX
 
-    def objective(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """Negative mean log-likelihood and its gradient w.r.t. the 6 parameters."""
+    def objective(
+        self, theta: np.ndarray, R: np.ndarray | None = None, Jt: np.ndarray | None = None
+    ) -> tuple[float, np.ndarray]:
+        """Negative mean log-likelihood and its gradient w.r.t. the 6 parameters.
+
+        ``R`` = ``rodrigues(theta[:3] / scale)`` and ``Jt`` = ``left_jacobian(theta[:3] /
+        scale).T / scale`` may be passed when the caller has them (the CPU path uses them)."""
         if self._np is not None:
-            return self._objective_np(theta)
+            return self._objective_np(theta, R, Jt)
         f, a, gX = self._forward(theta)
         n = f.shape[0]
         if self.outlier > 0:
@@ -213,14 +240,17 @@ class RefineProblem:
         grad = -np.concatenate([g_w, g_t]) / n
         return value, grad
 
-    def _objective_np(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+    def _objective_np(
+        self, theta: np.ndarray, R: np.ndarray | None = None, Jt: np.ndarray | None = None
+    ) -> tuple[float, np.ndarray]:
         """:meth:`objective` on the CPU: the compiled kernel, else NumPy."""
         robust = self.outlier > 0
         lin_off = math.log1p(-self.outlier) if robust else 0.0
         lout = math.log(self.outlier / self.n_keys) if robust else 0.0
         if self._kernel is not None:
             y, centroid, keys, image = self._np
-            R = rodrigues(theta[:3] / self.scale)
+            if R is None:
+                R = rodrigues(theta[:3] / self.scale)
             fsum, g_t, Mx = self._kernel(
                 R, centroid + theta[3:], y, keys, image, np.asarray(self.K, np.float64),
                 self.h, self.w, robust, lin_off, lout,
@@ -238,7 +268,9 @@ class RefineProblem:
             g_t = gX.sum(axis=0)
             Mx = a.T @ gX
         g_w = np.array([Mx[1, 2] - Mx[2, 1], Mx[2, 0] - Mx[0, 2], Mx[0, 1] - Mx[1, 0]])
-        g_w = left_jacobian(theta[:3] / self.scale).T @ g_w / self.scale
+        if Jt is None:
+            Jt = left_jacobian(theta[:3] / self.scale).T / self.scale
+        g_w = Jt @ g_w
         value = -float(fsum) / n
         grad = -np.concatenate([g_w, g_t]) / n
         return value, grad
@@ -376,8 +408,9 @@ def denominator_image(
     return out
 
 
-def projection_box(px: torch.Tensor, py: torch.Tensor, h: int, w: int
-                   ) -> tuple[int, int, int, int]:
+def projection_box(
+    px: torch.Tensor, py: torch.Tensor, h: int, w: int
+) -> tuple[int, int, int, int]:
     """The crop region the refinement objective can reach: the projections' bounding box plus
     a margin of 10 % of the crop side (at least 4 px), clipped to the crop.
 
@@ -571,9 +604,9 @@ def _with_silhouette(
     terms = terms if isinstance(terms, (list, tuple)) else [terms]
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        value, grad = prob.objective(theta)
         R = rodrigues(theta[:3] / prob.scale)
         J = left_jacobian(theta[:3] / prob.scale).T / prob.scale
+        value, grad = prob.objective(theta, R, J)
         for term in terms:
             a = term.y @ R.T
             f, gX = term.sums(a + (centroid + theta[3:]), K)
@@ -777,11 +810,13 @@ def refine_pose(
                 options["hess_inv0"] = Hi
     if optimizer == "bfgs":
         # theta is in mm (rotations scaled by the radius): one mm at the centroid's depth is
-        # fx / z pixels; the first steepest-descent step (no curvature estimate yet) is 1 px
+        # fx / z pixels; the first steepest-descent step (no curvature estimate yet) is 1 px;
+        # no step moves the pose by more than a quarter of the diameter
         px_per_mm = float(K[0, 0]) / max(float(centroid[2]), 1e-6)
         res = minimize_bfgs(
             objective, theta0, max_iter, gtol, xtol_px / px_per_mm, options.get("hess_inv0"),
-            first_step=1.0 / px_per_mm,
+            first_step=1.0 / px_per_mm, max_step=MAX_STEP_DIAMETERS * diameter,
+            max_dist=MAX_MOVE_DIAMETERS * diameter,
         )  # fmt: skip
     elif optimizer == "scipy":
         res = scipy.optimize.minimize(

@@ -163,3 +163,40 @@ def test_a_step_too_short_on_a_constant_slope_is_doubled():
     )
     assert abs(res.x[0] - 100.0) < 1.0
     assert res.nit < 15
+
+
+def test_max_step_keeps_a_huge_inverse_hessian_from_jumping_to_a_far_plateau():
+    """A bowl at x = 1 inside |x| < 10 and a lower plateau beyond (as a pose thrown off the
+    crop, where every point reads the border): an inverse Hessian 1e6 too large jumps onto
+    the plateau unless the step is capped."""
+
+    def fun(x):
+        if np.abs(x).max() >= 10.0:
+            return -100.0, np.zeros_like(x)
+        return 0.5 * float((x - 1.0) @ (x - 1.0)), x - 1.0
+
+    H0 = 1e6 * np.eye(2)
+    wild = minimize_bfgs(fun, np.zeros(2), max_iter=50, gtol=1e-9, xtol=0.0, hess_inv0=H0)
+    assert np.abs(wild.x).max() >= 10.0  # the premise: uncapped, it lands on the plateau
+    res = minimize_bfgs(
+        fun, np.zeros(2), max_iter=50, gtol=1e-9, xtol=0.0, hess_inv0=H0, max_step=0.5
+    )
+    assert np.allclose(res.x, 1.0, atol=1e-6)
+
+
+def test_max_dist_keeps_every_trial_point_near_the_start():
+    """The same plateau with uncapped steps: a ball of radius 5 round the start keeps every
+    evaluated point inside it, and the minimiser still finds the bowl's minimum."""
+    seen = []
+
+    def fun(x):
+        seen.append(x.copy())
+        if np.abs(x).max() >= 10.0:
+            return -100.0, np.zeros_like(x)
+        return 0.5 * float((x - 1.0) @ (x - 1.0)), x - 1.0
+
+    res = minimize_bfgs(
+        fun, np.zeros(2), max_iter=50, gtol=1e-9, xtol=0.0, hess_inv0=1e6 * np.eye(2), max_dist=5.0
+    )
+    assert max(np.linalg.norm(x) for x in seen) <= 5.0
+    assert np.allclose(res.x, 1.0, atol=1e-6)
