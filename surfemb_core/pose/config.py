@@ -191,10 +191,10 @@ class EstimatorConfig:
             line search failed on the kinks of the bilinear objective near its optimum, at
             two to three evaluations per iteration; every polish traced ended that way.
             Measured (2026-12-25, 80 crops per condition of the 16 benchmark conditions):
-            +3 -0 crops within 0.1 d of 1,280 (the plate 76 -> 77, the real occluder 78 ->
-            80), median MSPD within 0.05 px; the refinements' work (evaluations x points)
-            0.36 x SciPy's per crop; ``median_total_s`` 0.64 -> 0.49 s on seed 0.
-            docs/python_api.md has the figures.
+            +5 -1 crops within 0.1 d of 1,280 (the plate 76 -> 78, the can 79 -> 80, the real
+            occluder 78 -> 80, the confident mask 80 -> 79), median MSPD within 0.05 px; the
+            refinements' work (evaluations x points) 0.36 x SciPy's per crop;
+            ``median_total_s`` 0.64 -> 0.50 s on seed 0. docs/python_api.md has the figures.
         refine_xtol_px: with ``refine_optimizer="bfgs"``, a refinement stops once three
             quasi-Newton steps in a row move the visible points' centroid (and a point at the
             scale radius ``diameter / 2`` by the rotation) by less than this, in crop pixels.

@@ -652,7 +652,7 @@ def refine_pose(
     outline_field: np.ndarray | None = None,
     outline_free_offset: bool = True,
     optimizer: str = "bfgs",
-    xtol_px: float = 0.005,
+    xtol_px: float = 0.01,
 ) -> tuple[np.ndarray, np.ndarray, float, float] | None:
     """Refine a pose by BFGS on the visible surface's correspondence log-likelihood.
 
